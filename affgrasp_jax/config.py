@@ -1,0 +1,296 @@
+"""Dataclass configs: named presets, JSON/YAML files and ``key=value`` overrides.
+
+Every run is described by one frozen dataclass. It is built in three layers, each overriding the
+last: a named preset, an optional JSON/YAML file, then ``key=value`` strings from the command line
+(dotted keys reach nested dataclasses: ``data.batch_size=8``). Values are checked against the field
+types, so a typo or a wrong type is an error that names the field, never a silently ignored key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import types
+import typing
+from pathlib import Path
+from typing import Any, Callable, Literal, TypeVar
+
+import yaml
+
+T = TypeVar("T")
+
+_PRESETS: dict[type, dict[str, Callable[[], Any]]] = {}
+
+
+class ConfigError(ValueError):
+    """A config value, key, file or preset that does not fit the dataclass."""
+
+
+def register_preset(cls: type[T], name: str) -> Callable[[Callable[[], T]], Callable[[], T]]:
+    """Registers a zero-argument factory as the preset ``name`` of config class ``cls``."""
+
+    def decorator(factory: Callable[[], T]) -> Callable[[], T]:
+        table = _PRESETS.setdefault(cls, {})
+        if name in table:
+            raise ConfigError(f"preset {name!r} of {cls.__name__} is registered twice")
+        table[name] = factory
+        return factory
+
+    return decorator
+
+
+def preset_names(cls: type) -> list[str]:
+    """Names of the presets registered for ``cls``, in registration order."""
+    return list(_PRESETS.get(cls, {}))
+
+
+def preset(cls: type[T], name: str) -> T:
+    """The preset ``name`` of ``cls``; ``"default"`` is the class's own defaults unless registered."""
+    table = _PRESETS.get(cls, {})
+    if name in table:
+        return table[name]()
+    if name == "default":
+        return cls()
+    known = ", ".join(["default", *table]) if "default" not in table else ", ".join(table)
+    raise ConfigError(f"unknown preset {name!r} for {cls.__name__}; known: {known}")
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Plain JSON-compatible dict of a config dataclass (tuples become lists, paths strings)."""
+    if not dataclasses.is_dataclass(cfg):
+        raise ConfigError(f"{type(cfg).__name__} is not a config dataclass")
+    return {f.name: _plain(getattr(cfg, f.name)) for f in dataclasses.fields(cfg)}
+
+
+def _plain(value: Any) -> Any:
+    if dataclasses.is_dataclass(value):
+        return to_dict(value)
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, dict):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, Path):
+        return str(value)
+    return value
+
+
+def from_dict(cls: type[T], data: dict[str, Any], *, base: T | None = None, where: str = "") -> T:
+    """Builds ``cls`` from ``data``; keys absent from ``data`` keep the values of ``base``."""
+    if not isinstance(data, dict):
+        raise ConfigError(f"{where or cls.__name__}: expected a mapping, got {type(data).__name__}")
+    base = cls() if base is None else base
+    hints = typing.get_type_hints(cls)
+    names = {f.name for f in dataclasses.fields(cls)}
+    unknown = sorted(set(data) - names)
+    if unknown:
+        raise ConfigError(
+            f"{where or cls.__name__}: unknown key(s) {', '.join(unknown)}; known: {', '.join(sorted(names))}"
+        )
+    changes = {}
+    for key, value in data.items():
+        path = f"{where}.{key}" if where else key
+        current = getattr(base, key)
+        hint = hints[key]
+        if dataclasses.is_dataclass(current) and isinstance(value, dict):
+            changes[key] = from_dict(type(current), value, base=current, where=path)
+        else:
+            changes[key] = coerce(value, hint, path)
+    return dataclasses.replace(base, **changes)
+
+
+def coerce(value: Any, hint: Any, where: str) -> Any:
+    """Converts a parsed JSON/YAML value to the type ``hint``, or raises naming ``where``."""
+    origin = typing.get_origin(hint)
+    args = typing.get_args(hint)
+    if hint is Any:
+        return value
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        for option in (a for a in args if a is not type(None)):
+            try:
+                return coerce(value, option, where)
+            except ConfigError:
+                continue
+        raise ConfigError(f"{where}: {value!r} fits none of {hint}")
+    if origin is Literal:
+        if value not in args:
+            raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
+        return value
+    if origin in (tuple, list):
+        if isinstance(value, str):
+            value = [v.strip() for v in value.split(",") if v.strip()]
+        if not isinstance(value, (list, tuple)):
+            raise ConfigError(f"{where}: expected a list, got {value!r}")
+        if origin is tuple and args and args[-1] is not Ellipsis:
+            if len(value) != len(args):
+                raise ConfigError(f"{where}: expected {len(args)} values, got {len(value)}")
+            return tuple(coerce(v, a, f"{where}[{i}]") for i, (v, a) in enumerate(zip(value, args)))
+        item = args[0] if args else Any
+        items = [coerce(v, item, f"{where}[{i}]") for i, v in enumerate(value)]
+        return tuple(items) if origin is tuple else items
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise ConfigError(f"{where}: expected a mapping, got {value!r}")
+        return dict(value)
+    if dataclasses.is_dataclass(hint):
+        return from_dict(hint, value, where=where)
+    if hint is bool:
+        if isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected true or false, got {value!r}")
+    if hint is int:
+        if isinstance(value, int) and not isinstance(value, bool):
+            return value
+        raise ConfigError(f"{where}: expected an integer, got {value!r}")
+    if hint is float:
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return float(value)
+        raise ConfigError(f"{where}: expected a number, got {value!r}")
+    if hint is str:
+        if isinstance(value, (str, int, float)) and not isinstance(value, bool):
+            return str(value)
+        raise ConfigError(f"{where}: expected a string, got {value!r}")
+    if hint is Path:
+        if isinstance(value, (str, Path)):
+            return Path(value)
+        raise ConfigError(f"{where}: expected a path, got {value!r}")
+    raise ConfigError(f"{where}: unsupported field type {hint}")
+
+
+def parse_overrides(overrides: list[str] | tuple[str, ...]) -> dict[str, Any]:
+    """Turns ``["a.b=1", "c=[1, 2]"]`` into a nested dict; values are parsed as YAML scalars."""
+    nested: dict[str, Any] = {}
+    for item in overrides:
+        key, sep, raw = item.partition("=")
+        key = key.strip()
+        if not sep or not key:
+            raise ConfigError(f"override {item!r} is not of the form key=value")
+        try:
+            value = yaml.safe_load(raw) if raw.strip() else ""
+        except yaml.YAMLError as err:
+            raise ConfigError(f"override {item!r}: value does not parse: {err}") from err
+        node = nested
+        parts = key.split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+            if not isinstance(node, dict):
+                raise ConfigError(f"override {item!r} sets a field inside a non-mapping value")
+        node[parts[-1]] = value
+    return nested
+
+
+def load_file(path: str | Path) -> dict[str, Any]:
+    """Reads a JSON (``.json``) or YAML (``.yaml``/``.yml``) config file into a dict."""
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except OSError as err:
+        raise ConfigError(f"config file {path}: {err.strerror or err}") from err
+    try:
+        data = json.loads(text) if path.suffix == ".json" else yaml.safe_load(text)
+    except (json.JSONDecodeError, yaml.YAMLError) as err:
+        raise ConfigError(f"config file {path} does not parse: {err}") from err
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"config file {path} must hold a mapping at its top level")
+    return data
+
+
+def resolve(
+    cls: type[T],
+    preset_name: str = "default",
+    file: str | Path | None = None,
+    overrides: list[str] | tuple[str, ...] = (),
+) -> T:
+    """Preset, then file, then overrides: the resolved config of one run."""
+    cfg = preset(cls, preset_name)
+    if file is not None:
+        cfg = from_dict(cls, load_file(file), base=cfg)
+    if overrides:
+        cfg = from_dict(cls, parse_overrides(overrides), base=cfg)
+    return cfg
+
+
+def dumps(cfg: Any) -> str:
+    """The config as YAML text, in field order, for printing at the start of a run."""
+    return yaml.safe_dump(to_dict(cfg), sort_keys=False, default_flow_style=None)
+
+
+def save(cfg: Any, path: str | Path) -> Path:
+    """Writes the config as JSON or YAML (by suffix) so the run can be repeated from it."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    if path.suffix == ".json":
+        path.write_text(json.dumps(to_dict(cfg), indent=2) + "\n")
+    else:
+        path.write_text(dumps(cfg))
+    return path
+
+
+# --------------------------------------------------------------------------------------------
+# Configs of the data, prompt and metric commands. Model and trainer configs live beside their
+# code and register their presets the same way.
+
+
+@dataclasses.dataclass(frozen=True)
+class SynthConfig:
+    """The procedural RGB-D affordance dataset, written in RAGNet's layout.
+
+    Counts are samples (one target part in one scene); ``novel_classes`` appear only in
+    ``val_novel``, so that split measures generalisation to unseen object classes.
+    """
+
+    seed: int = 0
+    width: int = 320
+    height: int = 240
+    train: int = 96
+    reasoning_train: int = 48
+    val_seen: int = 32
+    val_novel: int = 24
+    reasoning_easy: int = 24
+    reasoning_hard: int = 24
+    min_objects: int = 1
+    max_objects: int = 4
+    novel_classes: tuple[str, ...] = ("scoop", "screwdriver")
+    jpeg_quality: int = 95
+
+
+register_preset(SynthConfig, "tiny")(
+    lambda: SynthConfig(width=128, height=96, train=8, reasoning_train=4, val_seen=6, val_novel=4,
+                        reasoning_easy=4, reasoning_hard=4)
+)
+
+
+@dataclasses.dataclass(frozen=True)
+class DataConfig:
+    """Which subset to read and how to batch it."""
+
+    root: str = "runs/synth"
+    subset: str = "synth_val_seen"
+    image_size: int = 840
+    batch_size: int = 4
+    shuffle: bool = False
+    seed: int = 0
+    num_epochs: int = 1
+    drop_remainder: bool = False
+    strict: bool = False
+    worker_count: int = 0
+
+
+@dataclasses.dataclass(frozen=True)
+class PromptConfig:
+    """Box-point prompt generation and the self-consistency filter."""
+
+    per_component: bool = True
+    min_area: int = 16
+    model_size: int = 840
+    iou_threshold: float = 0.6
+
+
+@dataclasses.dataclass(frozen=True)
+class MetricsConfig:
+    """gIoU/cIoU scoring: ``ragnet`` counts empty-on-empty as IoU 1, ``visionreasoner`` as 0."""
+
+    convention: Literal["ragnet", "visionreasoner"] = "ragnet"

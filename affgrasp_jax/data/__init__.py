@@ -1,0 +1,1 @@
+"""Datasets: RAGNet subsets, the synthetic stand-in, box-point prompts and grain pipelines."""

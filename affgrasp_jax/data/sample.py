@@ -1,0 +1,72 @@
+"""The record every data source yields, and the one way images and masks are read from disk."""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+
+class DataError(ValueError):
+    """A data file or entry that cannot be used; the message names the file and the reason."""
+
+
+@dataclasses.dataclass(frozen=True)
+class AffordanceSample:
+    """One target of one image: where its files are and what is asked about it.
+
+    ``sample_id`` is unique and stable within a subset (predicted masks are matched to samples by
+    it). ``class_id`` selects ``label == class_id`` in the mask image; ``None`` means ``label > 0``.
+    ``question`` is the instruction or reasoning question, ``answer`` the reasoning set's answer.
+    Depth (metres after ``depth_scale``) and the camera are present for RGB-D sources.
+    """
+
+    sample_id: str
+    subset: str
+    image_path: Path
+    mask_path: Path
+    object_class: str
+    class_id: int | None = None
+    question: str | None = None
+    answer: str | None = None
+    aff_methods: tuple[str, ...] = ()
+    aff_parts: tuple[str, ...] = ()
+    depth_path: Path | None = None
+    camera_path: Path | None = None
+
+
+def read_image(path: Path) -> np.ndarray:
+    """RGB uint8 array (H, W, 3) of an image file; ``DataError`` if missing or undecodable."""
+    data = _read_bytes(path)
+    image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if image is None:
+        raise DataError(f"{path}: not a decodable image")
+    return cv2.cvtColor(image, cv2.COLOR_BGR2RGB)
+
+
+def read_label(path: Path) -> np.ndarray:
+    """The label image (H, W) as stored (uint8 or uint16); a colour label becomes its channel max."""
+    data = _read_bytes(path)
+    label = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
+    if label is None:
+        raise DataError(f"{path}: not a decodable label image")
+    if label.ndim == 3:
+        label = label.max(axis=-1)
+    return label
+
+
+def read_mask(path: Path, class_id: int | None = None) -> np.ndarray:
+    """Boolean mask (H, W): ``label == class_id`` when an id is given, else ``label > 0``."""
+    label = read_label(path)
+    return label == class_id if class_id is not None else label > 0
+
+
+def _read_bytes(path: Path) -> bytes:
+    try:
+        return Path(path).read_bytes()
+    except FileNotFoundError:
+        raise DataError(f"{path}: file not found") from None
+    except OSError as err:
+        raise DataError(f"{path}: cannot be read ({err.strerror or err})") from err

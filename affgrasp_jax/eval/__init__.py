@@ -1,0 +1,1 @@
+"""Evaluation: gIoU/cIoU metrics and the segmentation pipeline."""

@@ -1,0 +1,1 @@
+"""Device meshes, partition rules and multi-host start-up."""

@@ -1,0 +1,1 @@
+"""GRPO: answer parsing, jitted rewards, the loss, the step and the trainer."""

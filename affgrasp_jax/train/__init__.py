@@ -1,0 +1,1 @@
+"""Shared training-loop pieces, cold-start SFT and SAM 2 LoRA fine-tuning."""
