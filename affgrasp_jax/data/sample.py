@@ -37,6 +37,22 @@ class AffordanceSample:
     camera_path: Path | None = None
 
 
+@dataclasses.dataclass(frozen=True)
+class LoadedSample:
+    """A sample with its arrays: ``image`` (H, W, 3) uint8 RGB, ``mask`` (H, W) bool.
+
+    ``depth`` is (H, W) float32 metres with 0 where invalid; ``intrinsics`` is the 3 x 3 K and
+    ``extrinsics`` the 4 x 4 camera-to-world transform, when the source has them.
+    """
+
+    sample: AffordanceSample
+    image: np.ndarray
+    mask: np.ndarray
+    depth: np.ndarray | None = None
+    intrinsics: np.ndarray | None = None
+    extrinsics: np.ndarray | None = None
+
+
 def read_image(path: Path) -> np.ndarray:
     """RGB uint8 array (H, W, 3) of an image file; ``DataError`` if missing or undecodable."""
     data = _read_bytes(path)
