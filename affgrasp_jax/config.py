@@ -118,8 +118,8 @@ def coerce(value: Any, hint: Any, where: str) -> Any:
             raise ConfigError(f"{where}: {value!r} is not one of {', '.join(map(repr, args))}")
         return value
     if origin in (tuple, list):
-        if isinstance(value, str):
-            value = [v.strip() for v in value.split(",") if v.strip()]
+        if isinstance(value, str):  # "a,b,c" from the command line
+            value = [yaml.safe_load(v) for v in value.split(",") if v.strip()]
         if not isinstance(value, (list, tuple)):
             raise ConfigError(f"{where}: expected a list, got {value!r}")
         if origin is tuple and args and args[-1] is not Ellipsis:
@@ -294,3 +294,51 @@ class MetricsConfig:
     """gIoU/cIoU scoring: ``ragnet`` counts empty-on-empty as IoU 1, ``visionreasoner`` as 0."""
 
     convention: Literal["ragnet", "visionreasoner"] = "ragnet"
+
+
+@dataclasses.dataclass(frozen=True)
+class InspectConfig:
+    """``affgrasp data inspect``: counts, class histogram and a PNG grid of samples."""
+
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    prompts: PromptConfig = dataclasses.field(default_factory=PromptConfig)
+    limit: int = 16
+    cols: int = 4
+    cell: int = 256
+
+
+@dataclasses.dataclass(frozen=True)
+class PromptsConfig:
+    """``affgrasp data prompts``: box-point prompts, optionally filtered by self-consistency.
+
+    ``predictor`` names the mask predictor of the filter: ``none`` writes every prompt, ``box``
+    uses the filled box as the predicted mask (a geometric baseline, not a segmenter).
+    """
+
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    prompts: PromptConfig = dataclasses.field(default_factory=PromptConfig)
+    predictor: Literal["none", "box"] = "none"
+
+
+@dataclasses.dataclass(frozen=True)
+class ScoreConfig:
+    """``affgrasp metrics``: score a folder of predicted masks ``<sample_id>.png`` on a subset."""
+
+    data: DataConfig = dataclasses.field(default_factory=DataConfig)
+    metrics: MetricsConfig = dataclasses.field(default_factory=MetricsConfig)
+    pred_dir: str = ""
+
+
+@dataclasses.dataclass(frozen=True)
+class QuickstartConfig:
+    """``affgrasp quickstart``: the embedded default run on synthetic data, end to end."""
+
+    synth: SynthConfig = dataclasses.field(default_factory=SynthConfig)
+    prompts: PromptConfig = dataclasses.field(default_factory=PromptConfig)
+    metrics: MetricsConfig = dataclasses.field(default_factory=MetricsConfig)
+    subsets: tuple[str, ...] = ("synth_val_seen", "synth_val_novel", "synth_easy", "synth_hard")
+
+
+register_preset(QuickstartConfig, "tiny")(
+    lambda: QuickstartConfig(synth=preset(SynthConfig, "tiny"))
+)

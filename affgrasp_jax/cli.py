@@ -1,0 +1,330 @@
+"""The ``affgrasp`` command: composes data, evaluation and grasping into runs.
+
+Every command resolves one config dataclass (``--preset``, then ``--config FILE``, then trailing
+``key=value`` overrides), prints it and saves it beside its outputs, so a run can be repeated.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import sys
+import textwrap
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+import cv2
+import numpy as np
+
+from affgrasp_jax import __version__
+from affgrasp_jax import config as C
+from affgrasp_jax.data.sample import DataError
+
+log = logging.getLogger("affgrasp_jax")
+
+
+# --------------------------------------------------------------------------------------------
+# Shared plumbing
+
+
+def _add_config_args(parser: argparse.ArgumentParser, cls: type, default_preset: str = "default") -> None:
+    names = ["default", *[n for n in C.preset_names(cls) if n != "default"]]
+    parser.add_argument("--preset", default=default_preset, choices=names, help="named preset (default: %(default)s)")
+    parser.add_argument("--config", type=Path, help="JSON or YAML file applied over the preset")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="field overrides, dotted for nested fields")
+
+
+def _resolve(args: argparse.Namespace, cls: type, flag_overrides: dict[str, Any]) -> Any:
+    """The run's config; explicit flags (``--root`` ...) come last, so they win."""
+    extra = [f"{key}={json.dumps(value)}" for key, value in flag_overrides.items() if value is not None]
+    return C.resolve(cls, args.preset, args.config, [*args.overrides, *extra])
+
+
+def _start(cfg: Any, out_dir: Path | None) -> None:
+    print("config:\n" + textwrap.indent(C.dumps(cfg), "  "), end="")
+    if out_dir is not None:
+        C.save(cfg, Path(out_dir) / "config.yaml")
+
+
+def _write_json(path: Path, data: Any) -> Path:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    return path
+
+
+def _open(cfg: C.DataConfig):
+    from affgrasp_jax.data.ragnet import open_subset
+
+    subset = open_subset(cfg.root, cfg.subset, strict=cfg.strict)
+    print(f"subset {cfg.subset}: {len(subset)} entries under {cfg.root}")
+    return subset
+
+
+def _report_skips(subset: Any) -> dict[str, int]:
+    if subset.skips.total:
+        print(subset.skips.summary())
+    return dict(subset.skips.counts)
+
+
+# --------------------------------------------------------------------------------------------
+# affgrasp data synth
+
+
+def cmd_data_synth(args: argparse.Namespace) -> int:
+    from affgrasp_jax.data.synthetic import generate
+
+    cfg = _resolve(args, C.SynthConfig, {})
+    _start(cfg, args.out)
+    summary = generate(cfg, args.out)
+    _write_json(Path(args.out) / "summary.json", summary)
+    print(json.dumps(summary, indent=2))
+    print(f"wrote the synthetic dataset to {args.out}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# affgrasp data inspect
+
+
+def cmd_data_inspect(args: argparse.Namespace) -> int:
+    from affgrasp_jax.data.inspect import class_histogram, render_grid
+
+    cfg = _resolve(args, C.InspectConfig, {"data.root": args.root, "data.subset": args.subset})
+    out = Path(args.out) if args.out else Path("runs/inspect") / cfg.data.subset
+    _start(cfg, out)
+    subset = _open(cfg.data)
+    histogram = class_histogram(subset.samples)
+    shown = []
+    for index in range(len(subset)):
+        if len(shown) >= cfg.limit:
+            break
+        loaded = subset.load(index)
+        if loaded is not None:
+            shown.append(loaded)
+    grid = render_grid(shown, out / "samples.png", cols=cfg.cols, cell=cfg.cell)
+    report = {"subset": cfg.data.subset, "entries": len(subset), "classes": histogram,
+              "skipped": _report_skips(subset), "grid": str(grid)}
+    _write_json(out / "inspect.json", report)
+    width = max((len(name) for name in histogram), default=5)
+    print(f"{'class':<{width}}  count")
+    for name, count in histogram.items():
+        print(f"{name:<{width}}  {count}")
+    print(f"wrote {grid} ({len(shown)} samples)")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# affgrasp data prompts
+
+
+def cmd_data_prompts(args: argparse.Namespace) -> int:
+    from affgrasp_jax.data.prompts import box_fill_predictor, prompt_records, self_consistency_filter
+
+    cfg = _resolve(args, C.PromptsConfig, {"data.root": args.root, "data.subset": args.subset,
+                                           "predictor": args.predictor})
+    out = Path(args.out) if args.out else Path("runs/prompts") / cfg.data.subset
+    _start(cfg, out)
+    subset = _open(cfg.data)
+    samples: Any = subset.iter_loaded()
+    report: dict[str, Any] = {}
+    if cfg.predictor == "box":
+        kept, filter_report = self_consistency_filter(
+            samples, box_fill_predictor, threshold=cfg.prompts.iou_threshold,
+            per_component=cfg.prompts.per_component, min_area=cfg.prompts.min_area,
+        )
+        samples = kept
+        report["self_consistency"] = filter_report.counts
+    path = out / "prompts.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    written = 0
+    with path.open("w") as f:
+        for record in prompt_records(samples, cfg.prompts):
+            f.write(json.dumps(record) + "\n")
+            written += 1
+    report.update(subset=cfg.data.subset, written=written, skipped=_report_skips(subset))
+    _write_json(out / "prompts_report.json", report)
+    print(json.dumps(report, indent=2))
+    print(f"wrote {written} prompt records to {path}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# affgrasp metrics
+
+
+def cmd_metrics(args: argparse.Namespace) -> int:
+    from affgrasp_jax.eval.metrics import score_folder
+
+    cfg = _resolve(args, C.ScoreConfig, {
+        "data.root": args.root, "data.subset": args.subset, "pred_dir": args.pred,
+        "metrics.convention": args.convention,
+    })
+    if not cfg.pred_dir:
+        raise C.ConfigError("pred_dir is not set: pass --pred DIR (a folder of <sample_id>.png masks)")
+    out = Path(args.out) if args.out else Path(cfg.pred_dir)
+    _start(cfg, None)
+    subset = _open(cfg.data)
+    summary, records, missing = score_folder(Path(cfg.pred_dir), subset.iter_loaded(), cfg.metrics.convention, cfg.data.subset)
+    report = {"subset": cfg.data.subset, "convention": cfg.metrics.convention, "summary": summary,
+              "missing_predictions": len(missing), "skipped": _report_skips(subset), "records": records}
+    path = _write_json(out / f"metrics_{cfg.data.subset}.json", report)
+    _print_metrics({cfg.data.subset: summary[cfg.data.subset]})
+    if missing:
+        print(f"{len(missing)} predictions missing or unreadable (scored as failed), e.g. {missing[0]}")
+    print(f"wrote {path}")
+    return 0
+
+
+def _print_metrics(rows: dict[str, dict[str, Any]]) -> None:
+    width = max(len(name) for name in rows)
+    print(f"{'subset':<{width}}  {'count':>5}  {'gIoU':>7}  {'cIoU':>7}")
+    for name, row in rows.items():
+        print(f"{name:<{width}}  {row['count']:>5}  {row['gIoU']:>7.4f}  {row['cIoU']:>7.4f}")
+
+
+# --------------------------------------------------------------------------------------------
+# affgrasp quickstart
+
+
+def cmd_quickstart(args: argparse.Namespace) -> int:
+    from affgrasp_jax.data.prompts import box_fill_predictor, prompts_from_mask, self_consistency_filter
+    from affgrasp_jax.data.ragnet import open_subset
+    from affgrasp_jax.data.synthetic import generate
+    from affgrasp_jax.eval.metrics import score_folder
+
+    cfg = _resolve(args, C.QuickstartConfig, {})
+    out = Path(args.out)
+    _start(cfg, out)
+    started = time.perf_counter()
+    root = out / "data"
+    synth = generate(cfg.synth, root)
+    print(f"[1/3] synthetic dataset: {synth['total'] if 'total' in synth else synth} under {root}")
+
+    train = open_subset(root, "synth_train")
+    _, consistency = self_consistency_filter(
+        train.iter_loaded(), box_fill_predictor, threshold=cfg.prompts.iou_threshold,
+        per_component=cfg.prompts.per_component, min_area=cfg.prompts.min_area,
+    )
+    print(f"[2/3] box-point prompts on synth_train, self-consistency with the box-fill baseline: {consistency.counts}")
+
+    print("[3/3] box-fill baseline (box prompt filled as the mask) scored on the validation subsets:")
+    results: dict[str, Any] = {}
+    for name in cfg.subsets:
+        subset = open_subset(root, name)
+        pred_dir = out / "predictions" / name
+        pred_dir.mkdir(parents=True, exist_ok=True)
+        for loaded in subset.iter_loaded():
+            items = prompts_from_mask(loaded.mask, cfg.prompts.per_component, cfg.prompts.min_area)
+            boxes = np.array([item.box for item in items], np.int64).reshape(-1, 4)
+            points = np.array([item.point for item in items], np.int64).reshape(-1, 2)
+            masks = box_fill_predictor(loaded.image, boxes, points)
+            union = masks.any(axis=0) if len(masks) else np.zeros(loaded.mask.shape, bool)
+            cv2.imwrite(str(pred_dir / f"{loaded.sample.sample_id}.png"), union.astype(np.uint8) * 255)
+        summary, _, missing = score_folder(pred_dir, subset.iter_loaded(), cfg.metrics.convention, name)
+        results[name] = summary[name] | {"missing": len(missing)}
+    _print_metrics(results)
+    report = {"synthetic": synth, "self_consistency": consistency.counts, "box_baseline": results,
+              "seconds": round(time.perf_counter() - started, 2)}
+    path = _write_json(out / "report.json", report)
+    print(f"done in {report['seconds']} s; wrote {path}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
+# The parser
+
+
+EXAMPLES = {
+    "synth": """examples:
+  affgrasp data synth --out runs/synth
+  affgrasp data synth --preset tiny --out /tmp/synth seed=3 novel_classes=[mug]""",
+    "inspect": """examples:
+  affgrasp data inspect --root runs/synth --subset synth_val_seen
+  affgrasp data inspect --root /data/ragnet --subset handal_mini limit=32 cols=8""",
+    "prompts": """examples:
+  affgrasp data prompts --root runs/synth --subset synth_train
+  affgrasp data prompts --root runs/synth --subset synth_train --predictor box prompts.iou_threshold=0.7""",
+    "metrics": """examples:
+  affgrasp metrics --pred runs/pred/handal_mini --root /data/ragnet --subset handal_mini
+  affgrasp metrics --pred runs/pred --root runs/synth --subset synth_val_seen --convention visionreasoner""",
+    "quickstart": """examples:
+  affgrasp quickstart
+  affgrasp quickstart --preset tiny --out /tmp/quick metrics.convention=visionreasoner""",
+}
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``affgrasp`` argument parser with every command and its examples."""
+    fmt = argparse.RawDescriptionHelpFormatter
+    parser = argparse.ArgumentParser(
+        prog="affgrasp", formatter_class=fmt,
+        description="AffordanceGrasp-R1 in JAX: reasoning affordance segmentation and grasping.",
+        epilog="Run 'affgrasp COMMAND --help' for a command's options and examples.",
+    )
+    parser.add_argument("--version", action="version", version=f"affgrasp-jax {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log every skipped sample")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+
+    data = commands.add_parser("data", help="build, inspect and prepare datasets", formatter_class=fmt)
+    data_commands = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
+
+    synth = data_commands.add_parser("synth", help="write the synthetic RGB-D affordance dataset in RAGNet's layout",
+                                     epilog=EXAMPLES["synth"], formatter_class=fmt)
+    synth.add_argument("--out", type=Path, default=Path("runs/synth"), help="dataset root to write (default: %(default)s)")
+    _add_config_args(synth, C.SynthConfig)
+    synth.set_defaults(run=cmd_data_synth)
+
+    inspect = data_commands.add_parser("inspect", help="counts, class histogram and a PNG grid of samples",
+                                       epilog=EXAMPLES["inspect"], formatter_class=fmt)
+    _add_data_flags(inspect)
+    inspect.add_argument("--out", type=Path, help="output folder (default: runs/inspect/SUBSET)")
+    _add_config_args(inspect, C.InspectConfig)
+    inspect.set_defaults(run=cmd_data_inspect)
+
+    prompts = data_commands.add_parser("prompts", help="box-point prompts per sample, optionally self-consistency filtered",
+                                       epilog=EXAMPLES["prompts"], formatter_class=fmt)
+    _add_data_flags(prompts)
+    prompts.add_argument("--predictor", choices=["none", "box"], help="mask predictor of the self-consistency filter")
+    prompts.add_argument("--out", type=Path, help="output folder (default: runs/prompts/SUBSET)")
+    _add_config_args(prompts, C.PromptsConfig)
+    prompts.set_defaults(run=cmd_data_prompts)
+
+    metrics = commands.add_parser("metrics", help="gIoU/cIoU of a folder of predicted masks on a subset",
+                                  epilog=EXAMPLES["metrics"], formatter_class=fmt)
+    metrics.add_argument("--pred", help="folder of predicted masks named <sample_id>.png")
+    _add_data_flags(metrics)
+    metrics.add_argument("--convention", choices=["ragnet", "visionreasoner"], help="empty-mask convention (default: ragnet)")
+    metrics.add_argument("--out", type=Path, help="folder for metrics_SUBSET.json (default: the predictions folder)")
+    _add_config_args(metrics, C.ScoreConfig)
+    metrics.set_defaults(run=cmd_metrics)
+
+    quick = commands.add_parser("quickstart", help="the embedded default run: synthetic data, prompts, baseline evaluation",
+                                epilog=EXAMPLES["quickstart"], formatter_class=fmt)
+    quick.add_argument("--out", type=Path, default=Path("runs/quickstart"), help="output folder (default: %(default)s)")
+    _add_config_args(quick, C.QuickstartConfig)
+    quick.set_defaults(run=cmd_quickstart)
+    return parser
+
+
+def _add_data_flags(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--root", help="data root holding the subset's pickle (RAGNet or synthetic)")
+    parser.add_argument("--subset", help="subset name, e.g. handal_mini, graspnet_seen, synth_val_seen")
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``affgrasp``; returns the process exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    run: Callable[[argparse.Namespace], int] = args.run
+    try:
+        return run(args)
+    except (C.ConfigError, DataError, FileNotFoundError) as err:
+        print(f"affgrasp: error: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

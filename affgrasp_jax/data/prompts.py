@@ -1,0 +1,296 @@
+"""Box-point prompts from ground-truth masks, their rescaling, and the self-consistency filter.
+
+A mask becomes one prompt per object part: the box of its extreme pixels and the centre of its
+largest inscribed circle. A sample is kept for training only if a segmenter prompted with those
+prompts reproduces the mask (IoU >= 0.6 in the paper); the segmenter is any callable, so the filter
+runs with SAM 2 or with the trivial box-fill baseline below.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+from collections.abc import Callable, Iterable, Iterator
+from typing import Any
+
+import cv2
+import numpy as np
+
+from affgrasp_jax.config import PromptConfig
+from affgrasp_jax.data.sample import LoadedSample
+
+log = logging.getLogger(__name__)
+
+# predictor(image (H, W, 3) uint8, boxes (K, 4) int, points (K, 2) int) -> masks (K, H, W) bool
+MaskPredictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+
+
+@dataclasses.dataclass(frozen=True)
+class BoxPoint:
+    """One prompt: ``box`` (x1, y1, x2, y2) of inclusive extreme pixels, ``point`` (x, y), ``area``."""
+
+    box: tuple[int, int, int, int]
+    point: tuple[int, int]
+    area: int
+
+
+def as_mask(mask: np.ndarray, name: str = "mask") -> np.ndarray:
+    """``mask`` as an (H, W) bool array; ValueError unless it is 2-D bool or a 0/1 integer array."""
+    mask = np.asarray(mask)
+    if mask.ndim != 2:
+        raise ValueError(f"{name} must be 2-D (H, W), got shape {mask.shape}")
+    if mask.dtype == np.bool_:
+        return mask
+    if not np.issubdtype(mask.dtype, np.integer):
+        raise ValueError(f"{name} must be bool or a 0/1 integer array, got dtype {mask.dtype}")
+    if mask.size and (mask.min() < 0 or mask.max() > 1):
+        raise ValueError(f"{name} holds values outside {{0, 1}} (min {mask.min()}, max {mask.max()})")
+    return mask.astype(bool)
+
+
+def box_from_mask(mask: np.ndarray) -> tuple[int, int, int, int]:
+    """(x1, y1, x2, y2): min/max column and row of the foreground, inclusive; ValueError if empty."""
+    mask = as_mask(mask)
+    rows = np.flatnonzero(mask.any(axis=1))
+    cols = np.flatnonzero(mask.any(axis=0))
+    if rows.size == 0:
+        raise ValueError("mask is empty: it has no box")
+    return int(cols[0]), int(rows[0]), int(cols[-1]), int(rows[-1])
+
+
+def inscribed_point(mask: np.ndarray) -> tuple[int, int]:
+    """(x, y) of the centre of the largest inscribed circle of the foreground.
+
+    The argmax of the exact Euclidean distance to the nearest background pixel, with everything
+    outside the image counted as background (the mask is padded by one zero pixel), so a mask that
+    touches the border is not given a point on the border. Ties go to the first maximum in
+    row-major order (smallest y, then smallest x). ValueError if the mask is empty.
+    """
+    mask = as_mask(mask)
+    if not mask.any():
+        raise ValueError("mask is empty: it has no inscribed point")
+    padded = np.pad(mask.astype(np.uint8), 1)
+    distance = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
+    y, x = np.unravel_index(int(np.argmax(distance)), distance.shape)  # argmax: first maximum
+    return int(x), int(y)
+
+
+def _prompt_of(mask: np.ndarray, x0: int = 0, y0: int = 0) -> BoxPoint:
+    """The prompt of a non-empty mask whose top-left pixel sits at (x0, y0) of the full image."""
+    x1, y1, x2, y2 = box_from_mask(mask)
+    px, py = inscribed_point(mask)
+    return BoxPoint(
+        box=(x1 + x0, y1 + y0, x2 + x0, y2 + y0),
+        point=(px + x0, py + y0),
+        area=int(np.count_nonzero(mask)),
+    )
+
+
+def prompts_from_mask(
+    mask: np.ndarray, per_component: bool = True, min_area: int = 16
+) -> list[BoxPoint]:
+    """Box-point prompts of a mask.
+
+    With ``per_component``, one prompt per 8-connected component of at least ``min_area`` pixels,
+    ordered by descending area, then by the top-left corner of the component's box (top first,
+    then left). When every component is smaller than ``min_area`` the largest one is still
+    prompted, so a non-empty mask always yields at least one prompt. Without ``per_component``,
+    one prompt for the whole mask. An empty mask yields [].
+    """
+    mask = as_mask(mask)
+    if min_area < 0:
+        raise ValueError(f"min_area must be >= 0, got {min_area}")
+    if not mask.any():
+        return []
+    if not per_component:
+        return [_prompt_of(mask)]
+    count, labels, stats, _ = cv2.connectedComponentsWithStats(
+        mask.astype(np.uint8), connectivity=8
+    )
+    components = [
+        (int(stats[i, cv2.CC_STAT_AREA]), int(stats[i, cv2.CC_STAT_TOP]),
+         int(stats[i, cv2.CC_STAT_LEFT]), i)
+        for i in range(1, count)  # label 0 is the background
+    ]
+    components.sort(key=lambda c: (-c[0], c[1], c[2]))
+    chosen = [c for c in components if c[0] >= min_area] or components[:1]
+    prompts = []
+    for _, top, left, i in chosen:
+        width, height = int(stats[i, cv2.CC_STAT_WIDTH]), int(stats[i, cv2.CC_STAT_HEIGHT])
+        # Working inside the component's box is cheaper and, since everything outside the box is
+        # not this component, gives the same distance transform as the full image.
+        crop = labels[top : top + height, left : left + width] == i
+        prompts.append(_prompt_of(crop, left, top))
+    return prompts
+
+
+def _scaled(
+    coords: np.ndarray | Iterable, image_size: tuple[int, int], model_size: int, to_model: bool
+) -> np.ndarray:
+    coords = np.asarray(coords, dtype=np.float64)
+    if coords.ndim == 0 or coords.shape[-1] % 2:
+        raise ValueError(
+            f"coords must have an even last axis of alternating x, y, got shape {coords.shape}"
+        )
+    width, height = image_size
+    if width <= 0 or height <= 0 or model_size <= 0:
+        raise ValueError(
+            f"image_size and model_size must be positive, got {image_size} and {model_size}"
+        )
+    sizes = np.tile(np.array([width, height], np.float64), coords.shape[-1] // 2)
+    # Same operation order as the peers' int(v * S / W + 0.5): multiply, divide, add, truncate.
+    scaled = coords * model_size / sizes if to_model else coords * sizes / model_size
+    return np.trunc(scaled + 0.5).astype(np.int64)
+
+
+def to_model_coords(
+    coords: np.ndarray | Iterable, image_size: tuple[int, int], model_size: int = 840
+) -> np.ndarray:
+    """Image pixel coordinates -> the model's ``model_size`` square: ``int(v * S / W + 0.5)``.
+
+    ``coords``' last axis alternates x, y (boxes (..., 4), points (..., 2)); ``image_size`` is
+    (W, H). x is scaled by the width and y by the height; the result is int64.
+    """
+    return _scaled(coords, image_size, model_size, to_model=True)
+
+
+def to_image_coords(
+    coords: np.ndarray | Iterable, image_size: tuple[int, int], model_size: int = 840
+) -> np.ndarray:
+    """Model-square coordinates -> image pixels: ``int(v * W / S + 0.5)``; inverse of the above."""
+    return _scaled(coords, image_size, model_size, to_model=False)
+
+
+def prompt_arrays(prompts: list[BoxPoint]) -> tuple[np.ndarray, np.ndarray]:
+    """Boxes (K, 4) and points (K, 2) int64 arrays of a prompt list (K may be 0)."""
+    boxes = np.array([p.box for p in prompts], np.int64).reshape(-1, 4)
+    points = np.array([p.point for p in prompts], np.int64).reshape(-1, 2)
+    return boxes, points
+
+
+def box_fill_predictor(image: np.ndarray, boxes: np.ndarray, points: np.ndarray) -> np.ndarray:
+    """A baseline predictor: each mask is its filled box (inclusive, clipped to the image).
+
+    It ignores the image and the points. It shows how much of the filter a box alone passes and
+    stands in for SAM 2 wherever no segmenter is loaded (tests, the quickstart).
+    """
+    height, width = image.shape[:2]
+    boxes = np.asarray(boxes, np.int64).reshape(-1, 4)
+    masks = np.zeros((len(boxes), height, width), bool)
+    for mask, (x1, y1, x2, y2) in zip(masks, boxes):
+        mask[max(y1, 0) : max(y2 + 1, 0), max(x1, 0) : max(x2 + 1, 0)] = True
+    return masks
+
+
+@dataclasses.dataclass
+class FilterReport:
+    """Counts of the self-consistency filter and one record per sample.
+
+    Each record holds ``sample_id``, ``status`` (``kept``, ``dropped_low_iou``,
+    ``skipped_empty_mask`` or ``predictor_error``), ``prompts`` (how many) and ``iou`` (None when
+    no mask was compared), plus ``error`` for predictor errors.
+    """
+
+    total: int = 0
+    kept: int = 0
+    dropped_low_iou: int = 0
+    skipped_empty_mask: int = 0
+    predictor_errors: int = 0
+    records: list[dict[str, Any]] = dataclasses.field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-able form of the report."""
+        return dataclasses.asdict(self)
+
+
+def _predicted_union(
+    predictor: MaskPredictor, loaded: LoadedSample, boxes: np.ndarray, points: np.ndarray
+) -> np.ndarray:
+    """OR of the predicted masks; ValueError when the predictor returns the wrong shape."""
+    masks = np.asarray(predictor(loaded.image, boxes, points))
+    expected = (len(boxes), *loaded.mask.shape)
+    if masks.shape != expected:
+        raise ValueError(f"predictor returned masks of shape {masks.shape}, expected {expected}")
+    return (masks != 0).any(axis=0)
+
+
+def self_consistency_filter(
+    samples: Iterable[LoadedSample],
+    predictor: MaskPredictor,
+    threshold: float = 0.6,
+    per_component: bool = True,
+    min_area: int = 16,
+) -> tuple[list[LoadedSample], FilterReport]:
+    """Keeps the samples whose prompts let ``predictor`` reproduce the ground-truth mask.
+
+    The prompts of a sample (``prompts_from_mask``) are passed together; the predicted masks are
+    OR-ed and the sample is kept when IoU with the ground truth is >= ``threshold``. Samples with
+    an empty mask are skipped; a predictor that raises or returns the wrong shape is counted and
+    logged, and the sample is dropped.
+    """
+    if not 0.0 <= threshold <= 1.0:
+        raise ValueError(f"threshold must lie in [0, 1], got {threshold}")
+    kept: list[LoadedSample] = []
+    report = FilterReport()
+    for loaded in samples:
+        sample_id = loaded.sample.sample_id
+        report.total += 1
+        gt = as_mask(loaded.mask, f"mask of {sample_id}")
+        prompts = prompts_from_mask(gt, per_component=per_component, min_area=min_area)
+        record: dict[str, Any] = {"sample_id": sample_id, "prompts": len(prompts), "iou": None}
+        report.records.append(record)
+        if not prompts:
+            report.skipped_empty_mask += 1
+            record["status"] = "skipped_empty_mask"
+            continue
+        boxes, points = prompt_arrays(prompts)
+        try:
+            predicted = _predicted_union(predictor, loaded, boxes, points)
+        except Exception as err:  # any predictor failure is one dropped, counted sample
+            report.predictor_errors += 1
+            record.update(status="predictor_error", error=f"{type(err).__name__}: {err}")
+            log.warning("self-consistency filter: predictor failed on %s: %s", sample_id, err)
+            continue
+        union = np.count_nonzero(predicted | gt)  # > 0: the ground truth is not empty
+        iou = np.count_nonzero(predicted & gt) / union
+        record["iou"] = float(iou)
+        if iou >= threshold:
+            report.kept += 1
+            record["status"] = "kept"
+            kept.append(loaded)
+        else:
+            report.dropped_low_iou += 1
+            record["status"] = "dropped_low_iou"
+    log.info(
+        "self-consistency filter: kept %d of %d (low IoU %d, empty mask %d, predictor errors %d)",
+        report.kept, report.total, report.dropped_low_iou, report.skipped_empty_mask,
+        report.predictor_errors,
+    )
+    return kept, report
+
+
+def prompt_records(samples: Iterable[LoadedSample], cfg: PromptConfig) -> Iterator[dict[str, Any]]:
+    """One JSON-able record per sample: its prompts in image and in model coordinates.
+
+    Keys: ``sample_id``, ``subset``, ``object_class``, ``image_size`` [W, H], ``boxes``,
+    ``points``, ``areas``, ``model_size``, ``model_boxes``, ``model_points``. A sample with an
+    empty mask has empty lists.
+    """
+    for loaded in samples:
+        sample = loaded.sample
+        mask = as_mask(loaded.mask, f"mask of {sample.sample_id}")
+        height, width = mask.shape
+        prompts = prompts_from_mask(mask, per_component=cfg.per_component, min_area=cfg.min_area)
+        boxes, points = prompt_arrays(prompts)
+        yield {
+            "sample_id": sample.sample_id,
+            "subset": sample.subset,
+            "object_class": sample.object_class,
+            "image_size": [width, height],
+            "boxes": boxes.tolist(),
+            "points": points.tolist(),
+            "areas": [p.area for p in prompts],
+            "model_size": cfg.model_size,
+            "model_boxes": to_model_coords(boxes, (width, height), cfg.model_size).tolist(),
+            "model_points": to_model_coords(points, (width, height), cfg.model_size).tolist(),
+        }

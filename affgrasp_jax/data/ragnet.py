@@ -1,0 +1,401 @@
+"""RAGNet's subsets (and the synthetic stand-in written in its layout) as lists of samples.
+
+Every subset is found under one data root: most are one index pickle ``<root>/<file>``, in one
+of two layouts (a list of per-sample dicts, or a dict of per-class parallel lists); full HANDAL is
+a directory glob. Opening a subset runs the cheap checks (schema, paths inside the root, files
+present); ``Subset.load`` reads the arrays and runs the rest. Entries that fail are counted and
+logged by reason and left out, or raise ``DataError`` in strict mode.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import re
+import threading
+from pathlib import Path
+from typing import Any, Iterator, Literal
+
+import numpy as np
+
+from affgrasp_jax.data.safe_pickle import load_pickle
+from affgrasp_jax.data.sample import AffordanceSample, DataError, LoadedSample, read_image, read_label, read_mask
+
+LOGGER = logging.getLogger("affgrasp_jax.data")
+
+SkipReason = Literal[
+    "missing file",
+    "path outside root",
+    "unreadable image",
+    "unreadable mask",
+    "unreadable depth",
+    "unreadable camera",
+    "size mismatch",
+    "empty mask",
+    "bad entry",
+]
+
+# Depth PNGs hold millimetres unless the camera file says otherwise.
+DEFAULT_DEPTH_SCALE = 1e-3
+HANDAL_GLOB = "HANDAL/without_depth/handal_dataset_*/test/*/rgb/*.jpg"
+
+
+@dataclasses.dataclass(frozen=True)
+class SubsetSpec:
+    """Where a subset's index lives and how it is laid out.
+
+    ``kind`` groups subsets for ``subset_names``: RAGNet's ``eval`` and ``train`` sets, and the
+    ``synthetic`` stand-in; ``split`` says whether it is meant for training or evaluation.
+    """
+
+    name: str
+    kind: Literal["eval", "train", "synthetic"]
+    split: Literal["train", "eval"]
+    layout: Literal["list", "dict", "handal_glob"]
+    file: str | None = None
+
+
+def _spec(name: str, kind: str, layout: str, file: str | None = None, split: str | None = None) -> SubsetSpec:
+    split = split or ("train" if kind == "train" else "eval")
+    return SubsetSpec(name=name, kind=kind, split=split, layout=layout, file=file)
+
+
+SUBSETS: dict[str, SubsetSpec] = {
+    spec.name: spec
+    for spec in (
+        _spec("handal_mini", "eval", "dict", "handal_mini_val.pkl"),
+        _spec("graspnet_seen", "eval", "dict", "graspnet_test_seen_val.pkl"),
+        _spec("graspnet_novel", "eval", "dict", "graspnet_test_novel_val.pkl"),
+        _spec("3doi", "eval", "dict", "3doi_val.pkl"),
+        _spec("handal_easy", "eval", "list", "handal_easy_reasoning_val.pkl"),
+        _spec("handal_hard", "eval", "list", "handal_hard_reasoning_val.pkl"),
+        _spec("3doi_reasoning", "eval", "list", "3doi_easy_reasoning_val.pkl"),
+        _spec("handal_all", "eval", "handal_glob"),
+        *(
+            _spec(name, "train", "list", f"{name}.pkl")
+            for name in (
+                "openx_train",
+                "graspnet_train",
+                "egoobjects_train",
+                "rlbench_train",
+                "handal_hard_reasoning_train",
+                "egoobjects_easy_reasoning_train",
+                "egoobjects_hard_reasoning_train",
+            )
+        ),
+        _spec("synth_train", "synthetic", "list", "synth_train.pkl", split="train"),
+        _spec("synth_reasoning_train", "synthetic", "list", "synth_reasoning_train.pkl", split="train"),
+        _spec("synth_val_seen", "synthetic", "dict", "synth_val_seen.pkl"),
+        _spec("synth_val_novel", "synthetic", "dict", "synth_val_novel.pkl"),
+        _spec("synth_easy", "synthetic", "list", "synth_easy_reasoning_val.pkl"),
+        _spec("synth_hard", "synthetic", "list", "synth_hard_reasoning_val.pkl"),
+    )
+}
+
+
+def subset_names(kind: str | None = None) -> list[str]:
+    """Names of the registered subsets, all or those of one kind (eval, train, synthetic)."""
+    kinds = {spec.kind for spec in SUBSETS.values()}
+    if kind is not None and kind not in kinds:
+        raise ValueError(f"unknown subset kind {kind!r}; known: {', '.join(sorted(kinds))}")
+    return [name for name, spec in SUBSETS.items() if kind is None or spec.kind == kind]
+
+
+class SkipCounter:
+    """Counts skipped samples by reason, keeps the first few, and logs each one once."""
+
+    max_examples = 5
+
+    def __init__(self, subset: str):
+        self.subset = subset
+        self.counts: dict[str, int] = {}
+        self.examples: list[tuple[AffordanceSample | str, str]] = []
+        self._seen: set[tuple[str, str]] = set()
+        self._lock = threading.Lock()
+
+    def record(self, item: AffordanceSample | str, reason: SkipReason, detail: str) -> None:
+        """Counts one skip; the same sample skipped again for the same reason counts once."""
+        key = (item.sample_id if isinstance(item, AffordanceSample) else item, reason)
+        with self._lock:
+            if key in self._seen:
+                return
+            self._seen.add(key)
+            self.counts[reason] = self.counts.get(reason, 0) + 1
+            if len(self.examples) < self.max_examples:
+                self.examples.append((item, reason))
+        LOGGER.warning("%s: skipped (%s): %s", self.subset, reason, detail)
+
+    @property
+    def total(self) -> int:
+        """Number of skipped samples over all reasons."""
+        return sum(self.counts.values())
+
+    def summary(self) -> str:
+        """One line such as ``graspnet_seen: 3 skipped (missing file 2, empty mask 1)``."""
+        if not self.counts:
+            return f"{self.subset}: nothing skipped"
+        parts = ", ".join(f"{reason} {count}" for reason, count in sorted(self.counts.items()))
+        return f"{self.subset}: {self.total} skipped ({parts})"
+
+    def __getstate__(self) -> dict[str, Any]:
+        # Data-loading worker processes get a copy; a lock cannot be pickled.
+        state = self.__dict__.copy()
+        del state["_lock"]
+        return state
+
+    def __setstate__(self, state: dict[str, Any]) -> None:
+        self.__dict__.update(state)
+        self._lock = threading.Lock()
+
+
+class _Skip(Exception):
+    """Internal: one entry or sample fails a check."""
+
+    def __init__(self, reason: SkipReason, detail: str):
+        super().__init__(detail)
+        self.reason = reason
+        self.detail = detail
+
+
+class Subset:
+    """The samples of one subset that passed the cheap checks, and the reader of their arrays."""
+
+    def __init__(self, root: Path, spec: SubsetSpec, samples: list[AffordanceSample], skips: SkipCounter, strict: bool):
+        self.name = spec.name
+        self.spec = spec
+        self.root = root
+        self.samples = samples
+        self.skips = skips
+        self.strict = strict
+
+    def __len__(self) -> int:
+        return len(self.samples)
+
+    def load(self, index: int) -> LoadedSample | None:
+        """The arrays of sample ``index``; ``None`` (a counted skip) or ``DataError`` if strict."""
+        sample = self.samples[index]
+        try:
+            return _read_sample(sample)
+        except _Skip as skip:
+            _report(self.skips, sample, skip, self.strict)
+            return None
+
+    def iter_loaded(self) -> Iterator[LoadedSample]:
+        """The samples whose files all read and pass the checks, in order."""
+        for index in range(len(self.samples)):
+            loaded = self.load(index)
+            if loaded is not None:
+                yield loaded
+
+
+def open_subset(root: str | Path, name: str, strict: bool = False) -> Subset:
+    """Reads the index of subset ``name`` under ``root`` and checks every entry's paths."""
+    if name not in SUBSETS:
+        raise DataError(f"unknown subset {name!r}; known: {', '.join(SUBSETS)}")
+    spec = SUBSETS[name]
+    root = Path(root).resolve()
+    if not root.is_dir():
+        raise DataError(f"data root {root} is not a directory")
+    skips = SkipCounter(name)
+    if spec.layout == "handal_glob":
+        entries = _handal_entries(root)
+    else:
+        index_path = root / spec.file
+        data = load_pickle(index_path)
+        where = f"{name} ({index_path})"
+        entries = _list_entries(data, where) if spec.layout == "list" else _dict_entries(data, where)
+    samples = []
+    for location, fields in entries:
+        try:
+            samples.append(_make_sample(root, spec.name, location, fields))
+        except _Skip as skip:
+            _report(skips, location, skip, strict)
+    return Subset(root, spec, _with_unique_ids(samples), skips, strict)
+
+
+def _report(skips: SkipCounter, item: AffordanceSample | str, skip: _Skip, strict: bool) -> None:
+    if strict:
+        raise DataError(f"{skips.subset}: {skip.detail} ({skip.reason})")
+    skips.record(item, skip.reason, skip.detail)
+
+
+# --------------------------------------------------------------------------------------------
+# Index layouts -> (location, fields) with one field set: image, mask, object_class, class_id,
+# question, answer, aff_methods, aff_parts, depth, camera. Structural problems raise; a missing
+# key in one entry is that entry's skip.
+
+_LIST_KEYS = {
+    "frame_path": "image",
+    "mask_path": "mask",
+    "task_object_class": "object_class",
+    "graspnet_object_id": "class_id",
+    "question": "question",
+    "instruction": "instruction",
+    "answer": "answer",
+    "aff_methods": "aff_methods",
+    "aff_parts": "aff_parts",
+    "depth_path": "depth",
+    "camera_path": "camera",
+}
+_LIST_REQUIRED = ("frame_path", "mask_path", "task_object_class")
+
+_DICT_KEYS = {
+    "images": "image",
+    "labels": "mask",
+    "class_names": "object_class",
+    "class_ids": "class_id",
+    "instructions": "instruction",
+    "aff_methods": "aff_methods",
+    "aff_parts": "aff_parts",
+    "depths": "depth",
+    "cameras": "camera",
+}
+_DICT_REQUIRED = ("images", "labels", "class_names")
+
+Entry = tuple[str, dict[str, Any]]
+
+
+def _list_entries(data: object, where: str) -> list[Entry]:
+    if not isinstance(data, list):
+        raise DataError(f"{where}: expected a list of entries, got {type(data).__name__}")
+    entries = []
+    for i, entry in enumerate(data):
+        location = f"{where} entry {i}"
+        if not isinstance(entry, dict):
+            raise DataError(f"{location}: expected a dict, got {type(entry).__name__}")
+        missing = [key for key in _LIST_REQUIRED if key not in entry]
+        if missing:
+            entries.append((location, {"missing": missing}))
+            continue
+        fields = {_LIST_KEYS[key]: value for key, value in entry.items() if key in _LIST_KEYS}
+        entries.append((location, _checked_fields(fields, location)))
+    return entries
+
+
+def _dict_entries(data: object, where: str) -> list[Entry]:
+    if not isinstance(data, dict):
+        raise DataError(f"{where}: expected a dict of per-class lists, got {type(data).__name__}")
+    missing = [key for key in _DICT_REQUIRED if key not in data]
+    if missing:
+        raise DataError(f"{where}: missing key(s) {', '.join(missing)}")
+    classes = data["images"].keys() if isinstance(data["images"], dict) else ()
+    for key in (k for k in _DICT_KEYS if k in data):
+        table = data[key]
+        if not isinstance(table, dict):
+            raise DataError(f"{where}: {key} is a {type(table).__name__}, expected a dict by class")
+        if table.keys() != classes:
+            diff = sorted(map(str, table.keys() ^ classes))
+            raise DataError(f"{where}: {key} and images differ in class keys ({', '.join(diff)})")
+    entries = []
+    for cls in classes:
+        lists = {key: data[key][cls] for key in _DICT_KEYS if key in data}
+        for key, values in lists.items():
+            if not isinstance(values, list):
+                raise DataError(f"{where}: {key}[{cls!r}] is a {type(values).__name__}, expected a list")
+        lengths = {key: len(values) for key, values in lists.items()}
+        if len(set(lengths.values())) > 1:
+            shown = ", ".join(f"{key} {n}" for key, n in lengths.items())
+            raise DataError(f"{where}: class {cls!r} has lists of unequal length ({shown})")
+        for i in range(lengths["images"]):
+            location = f"{where} class {cls!r} entry {i}"
+            fields = {_DICT_KEYS[key]: values[i] for key, values in lists.items()}
+            entries.append((location, _checked_fields(fields, location)))
+    return entries
+
+
+def _handal_entries(root: Path) -> list[Entry]:
+    entries = []
+    for image in sorted(root.glob(HANDAL_GLOB)):
+        # .../handal_dataset_<cls>/test/<sequence>/rgb/<frame>.jpg
+        object_class = image.parents[3].name.removeprefix("handal_dataset_")
+        mask = image.parent.parent / "mask_parts" / f"{image.stem}_000000_handle.png"
+        fields = {"image": str(image), "mask": str(mask), "object_class": object_class}
+        entries.append((str(image), fields))
+    return entries
+
+
+def _checked_fields(fields: dict[str, Any], location: str) -> dict[str, Any]:
+    """Type-checks one entry's fields; a value of the wrong type is a malformed index."""
+
+    def fail(key: str, expected: str) -> None:
+        raise DataError(f"{location}: {key} is {fields[key]!r}, expected {expected}")
+
+    for key in ("image", "mask", "object_class"):
+        if not isinstance(fields[key], str):
+            fail(key, "a string")
+    for key in ("depth", "camera", "question", "instruction", "answer"):
+        if fields.get(key) is not None and not isinstance(fields[key], str):
+            fail(key, "a string or None")
+    class_id = fields.get("class_id")
+    if class_id is not None and (isinstance(class_id, bool) or not isinstance(class_id, int)):
+        fail("class_id", "an integer or None")
+    for key in ("aff_methods", "aff_parts"):
+        value = fields.get(key, ())
+        if isinstance(value, str):
+            value = (value,)
+        if not isinstance(value, (list, tuple)) or not all(isinstance(v, str) for v in value):
+            fail(key, "a string or a list of strings")
+        fields[key] = tuple(value)
+    return fields
+
+
+# --------------------------------------------------------------------------------------------
+# Entry -> sample: paths resolved inside the root and present on disk.
+
+
+def _make_sample(root: Path, subset: str, location: str, fields: dict[str, Any]) -> AffordanceSample:
+    if "missing" in fields:
+        raise _Skip("bad entry", f"{location}: missing key(s) {', '.join(fields['missing'])}")
+    paths = {
+        key: _inside_root(root, fields[key], location)
+        for key in ("image", "mask", "depth", "camera")
+        if fields.get(key) is not None
+    }
+    for key, path in paths.items():
+        if not path.is_file():
+            raise _Skip("missing file", f"{location}: {key} file {path} not found")
+    question = fields.get("question") or fields.get("instruction")
+    return AffordanceSample(
+        sample_id="",
+        subset=subset,
+        image_path=paths["image"],
+        mask_path=paths["mask"],
+        object_class=fields["object_class"],
+        class_id=fields.get("class_id"),
+        question=question,
+        answer=fields.get("answer"),
+        aff_methods=fields["aff_methods"],
+        aff_parts=fields["aff_parts"],
+        depth_path=paths.get("depth"),
+        camera_path=paths.get("camera"),
+    )
+
+
+def _inside_root(root: Path, raw: str, location: str) -> Path:
+    """``raw`` resolved against ``root`` (symlinks and ``..`` followed); it must stay inside."""
+    path = (root / raw).resolve()  # an absolute ``raw`` replaces ``root`` in the join
+    if not path.is_relative_to(root):
+        raise _Skip("path outside root", f"{location}: {raw!r} resolves to {path}, outside {root}")
+    return path
+
+
+_UNSAFE_ID_CHARS = re.compile(r"[^A-Za-z0-9._-]")
+
+
+def _with_unique_ids(samples: list[AffordanceSample]) -> list[AffordanceSample]:
+    """Gives each sample its id: the mask path under the root, ``/`` -> ``__``, made unique."""
+    taken: set[str] = set()
+    result = []
+    for sample in samples:
+        relative = sample.mask_path.relative_to(_root_of(sample.mask_path, samples)).with_suffix("")
+        base = _UNSAFE_ID_CHARS.sub("_", "__".join(relative.parts))
+        if sample.class_id is not None:
+            base = f"{base}__id{sample.class_id}"
+        sample_id, n = base, 0
+        while sample_id in taken:
+            n += 1
+            sample_id = f"{base}__{n}"
+        taken.add(sample_id)
+        result.append(dataclasses.replace(sample, sample_id=sample_id))
+    return result
