@@ -189,7 +189,7 @@ def _print_metrics(rows: dict[str, dict[str, Any]]) -> None:
 
 
 def cmd_quickstart(args: argparse.Namespace) -> int:
-    from affgrasp_jax.data.prompts import box_fill_predictor, prompts_from_mask, self_consistency_filter
+    from affgrasp_jax.data.prompts import box_fill_predictor, prompt_arrays, prompts_from_mask, self_consistency_filter
     from affgrasp_jax.data.ragnet import open_subset
     from affgrasp_jax.data.synthetic import generate
     from affgrasp_jax.eval.metrics import score_folder
@@ -217,9 +217,7 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
         pred_dir.mkdir(parents=True, exist_ok=True)
         for loaded in subset.iter_loaded():
             items = prompts_from_mask(loaded.mask, cfg.prompts.per_component, cfg.prompts.min_area)
-            boxes = np.array([item.box for item in items], np.int64).reshape(-1, 4)
-            points = np.array([item.point for item in items], np.int64).reshape(-1, 2)
-            masks = box_fill_predictor(loaded.image, boxes, points)
+            masks = box_fill_predictor(loaded.image, *prompt_arrays(items))
             union = masks.any(axis=0) if len(masks) else np.zeros(loaded.mask.shape, bool)
             cv2.imwrite(str(pred_dir / f"{loaded.sample.sample_id}.png"), union.astype(np.uint8) * 255)
         summary, _, missing = score_folder(pred_dir, subset.iter_loaded(), cfg.metrics.convention, name)

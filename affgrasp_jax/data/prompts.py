@@ -27,7 +27,8 @@ MaskPredictor = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
 
 @dataclasses.dataclass(frozen=True)
 class BoxPoint:
-    """One prompt: ``box`` (x1, y1, x2, y2) of inclusive extreme pixels, ``point`` (x, y), ``area``."""
+    """One prompt: ``box`` (x1, y1, x2, y2) of inclusive extreme pixels, ``point`` (x, y) and the
+    ``area`` in pixels."""
 
     box: tuple[int, int, int, int]
     point: tuple[int, int]
@@ -42,14 +43,18 @@ def as_mask(mask: np.ndarray, name: str = "mask") -> np.ndarray:
     if mask.dtype == np.bool_:
         return mask
     if not np.issubdtype(mask.dtype, np.integer):
-        raise ValueError(f"{name} must be bool or a 0/1 integer array, got dtype {mask.dtype}")
+        raise ValueError(f"{name} must be bool or 0/1 integers, got dtype {mask.dtype}")
     if mask.size and (mask.min() < 0 or mask.max() > 1):
-        raise ValueError(f"{name} holds values outside {{0, 1}} (min {mask.min()}, max {mask.max()})")
+        raise ValueError(
+            f"{name} holds values outside {{0, 1}} (min {mask.min()}, max {mask.max()})"
+        )
     return mask.astype(bool)
 
 
 def box_from_mask(mask: np.ndarray) -> tuple[int, int, int, int]:
-    """(x1, y1, x2, y2): min/max column and row of the foreground, inclusive; ValueError if empty."""
+    """(x1, y1, x2, y2): the min/max column and row of the foreground, inclusive.
+
+    ValueError if the mask is empty."""
     mask = as_mask(mask)
     rows = np.flatnonzero(mask.any(axis=1))
     cols = np.flatnonzero(mask.any(axis=0))
@@ -63,16 +68,20 @@ def inscribed_point(mask: np.ndarray) -> tuple[int, int]:
 
     The argmax of the exact Euclidean distance to the nearest background pixel, with everything
     outside the image counted as background (the mask is padded by one zero pixel), so a mask that
-    touches the border is not given a point on the border. Ties go to the first maximum in
-    row-major order (smallest y, then smallest x). ValueError if the mask is empty.
+    touches the border is not given a point on the border. The maximum is often a flat ridge (the
+    middle line of a bar-shaped handle): ties go to the maximum nearest the ridge's mean position,
+    then to the first of those in row-major order (smallest y, then smallest x), so a bar gets its
+    middle, not its end. ValueError if the mask is empty.
     """
     mask = as_mask(mask)
     if not mask.any():
         raise ValueError("mask is empty: it has no inscribed point")
     padded = np.pad(mask.astype(np.uint8), 1)
     distance = cv2.distanceTransform(padded, cv2.DIST_L2, cv2.DIST_MASK_PRECISE)[1:-1, 1:-1]
-    y, x = np.unravel_index(int(np.argmax(distance)), distance.shape)  # argmax: first maximum
-    return int(x), int(y)
+    ys, xs = np.nonzero(distance == distance.max())  # row-major order
+    offsets = (ys - ys.mean()) ** 2 + (xs - xs.mean()) ** 2
+    best = int(np.argmin(offsets))  # argmin: the first of equal offsets
+    return int(xs[best]), int(ys[best])
 
 
 def _prompt_of(mask: np.ndarray, x0: int = 0, y0: int = 0) -> BoxPoint:
@@ -117,8 +126,9 @@ def prompts_from_mask(
     prompts = []
     for _, top, left, i in chosen:
         width, height = int(stats[i, cv2.CC_STAT_WIDTH]), int(stats[i, cv2.CC_STAT_HEIGHT])
-        # Working inside the component's box is cheaper and, since everything outside the box is
-        # not this component, gives the same distance transform as the full image.
+        # The component's box, padded by one background pixel inside inscribed_point, gives the
+        # same distances as the component alone in the full image (the nearest background pixel
+        # outside the box is never nearer than the padding ring), at a fraction of the cost.
         crop = labels[top : top + height, left : left + width] == i
         prompts.append(_prompt_of(crop, left, top))
     return prompts
@@ -198,6 +208,12 @@ class FilterReport:
     predictor_errors: int = 0
     records: list[dict[str, Any]] = dataclasses.field(default_factory=list)
 
+    @property
+    def counts(self) -> dict[str, int]:
+        """The counts alone: total, kept, dropped_low_iou, skipped_empty_mask, predictor_errors."""
+        names = [f.name for f in dataclasses.fields(self) if f.name != "records"]
+        return {name: getattr(self, name) for name in names}
+
     def to_dict(self) -> dict[str, Any]:
         """JSON-able form of the report."""
         return dataclasses.asdict(self)
@@ -206,12 +222,15 @@ class FilterReport:
 def _predicted_union(
     predictor: MaskPredictor, loaded: LoadedSample, boxes: np.ndarray, points: np.ndarray
 ) -> np.ndarray:
-    """OR of the predicted masks; ValueError when the predictor returns the wrong shape."""
+    """OR of the predicted masks; ValueError when they are not (K, H, W) bool (logits or
+    probabilities would need a threshold this filter cannot guess)."""
     masks = np.asarray(predictor(loaded.image, boxes, points))
     expected = (len(boxes), *loaded.mask.shape)
     if masks.shape != expected:
         raise ValueError(f"predictor returned masks of shape {masks.shape}, expected {expected}")
-    return (masks != 0).any(axis=0)
+    if masks.dtype != np.bool_:
+        raise ValueError(f"predictor returned masks of dtype {masks.dtype}, expected bool")
+    return masks.any(axis=0)
 
 
 def self_consistency_filter(
@@ -225,8 +244,8 @@ def self_consistency_filter(
 
     The prompts of a sample (``prompts_from_mask``) are passed together; the predicted masks are
     OR-ed and the sample is kept when IoU with the ground truth is >= ``threshold``. Samples with
-    an empty mask are skipped; a predictor that raises or returns the wrong shape is counted and
-    logged, and the sample is dropped.
+    an empty mask are skipped; a predictor that raises or returns masks of the wrong shape or dtype
+    is counted and logged, and the sample is dropped.
     """
     if not 0.0 <= threshold <= 1.0:
         raise ValueError(f"threshold must lie in [0, 1], got {threshold}")

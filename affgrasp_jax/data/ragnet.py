@@ -39,6 +39,7 @@ SkipReason = Literal[
 # Depth PNGs hold millimetres unless the camera file says otherwise.
 DEFAULT_DEPTH_SCALE = 1e-3
 HANDAL_GLOB = "HANDAL/without_depth/handal_dataset_*/test/*/rgb/*.jpg"
+RAGNET_DATA_DIR = "data"
 
 
 @dataclasses.dataclass(frozen=True)
@@ -159,9 +160,15 @@ class _Skip(Exception):
 
 
 class Subset:
-    """The samples of one subset that passed the cheap checks, and the reader of their arrays."""
+    """The samples of one subset that passed the cheap checks, and the reader of their arrays.
 
-    def __init__(self, root: Path, spec: SubsetSpec, samples: list[AffordanceSample], skips: SkipCounter, strict: bool):
+    ``samples[i].sample_id`` names sample ``i``; ``skips`` counts what was left out, at opening
+    and at loading; ``strict`` makes every skip a ``DataError``.
+    """
+
+    def __init__(
+        self, root: Path, spec: SubsetSpec, samples: list[AffordanceSample], skips: SkipCounter, strict: bool
+    ):
         self.name = spec.name
         self.spec = spec
         self.root = root
@@ -190,7 +197,12 @@ class Subset:
 
 
 def open_subset(root: str | Path, name: str, strict: bool = False) -> Subset:
-    """Reads the index of subset ``name`` under ``root`` and checks every entry's paths."""
+    """Reads the index of subset ``name`` under ``root`` and checks every entry's paths.
+
+    A malformed index raises ``DataError``. An entry that fails a check (a missing key, a path
+    outside the root, a missing file) is left out and counted in ``subset.skips``; with
+    ``strict`` it raises ``DataError`` instead, here and in ``Subset.load``.
+    """
     if name not in SUBSETS:
         raise DataError(f"unknown subset {name!r}; known: {', '.join(SUBSETS)}")
     spec = SUBSETS[name]
@@ -211,7 +223,7 @@ def open_subset(root: str | Path, name: str, strict: bool = False) -> Subset:
             samples.append(_make_sample(root, spec.name, location, fields))
         except _Skip as skip:
             _report(skips, location, skip, strict)
-    return Subset(root, spec, _with_unique_ids(samples), skips, strict)
+    return Subset(root, spec, _with_unique_ids(root, samples), skips, strict)
 
 
 def _report(skips: SkipCounter, item: AffordanceSample | str, skip: _Skip, strict: bool) -> None:
@@ -311,7 +323,9 @@ def _handal_entries(root: Path) -> list[Entry]:
         object_class = image.parents[3].name.removeprefix("handal_dataset_")
         mask = image.parent.parent / "mask_parts" / f"{image.stem}_000000_handle.png"
         fields = {"image": str(image), "mask": str(mask), "object_class": object_class}
-        entries.append((str(image), fields))
+        entries.append((str(image), _checked_fields(fields, str(image))))
+    if not entries:
+        raise DataError(f"handal_all: no frame matches {root / HANDAL_GLOB}")
     return entries
 
 
@@ -373,22 +387,31 @@ def _make_sample(root: Path, subset: str, location: str, fields: dict[str, Any])
 
 
 def _inside_root(root: Path, raw: str, location: str) -> Path:
-    """``raw`` resolved against ``root`` (symlinks and ``..`` followed); it must stay inside."""
-    path = (root / raw).resolve()  # an absolute ``raw`` replaces ``root`` in the join
-    if not path.is_relative_to(root):
-        raise _Skip("path outside root", f"{location}: {raw!r} resolves to {path}, outside {root}")
-    return path
+    """``raw`` resolved against ``root`` (symlinks and ``..`` followed); it must stay inside.
+
+    RAGNet's own index files name files as ``./data/<source>/...``, relative to the folder that
+    holds ``data/``; such a path is also tried with that first ``data`` component dropped.
+    """
+    candidates = [Path(raw)]
+    parts = candidates[0].parts
+    if not candidates[0].is_absolute() and len(parts) > 1 and parts[0] == RAGNET_DATA_DIR:
+        candidates.append(Path(*parts[1:]))
+    # An absolute ``raw`` replaces ``root`` in the join.
+    inside = [p for p in ((root / c).resolve() for c in candidates) if p.is_relative_to(root)]
+    if not inside:
+        raise _Skip("path outside root", f"{location}: {raw!r} resolves outside {root}")
+    return next((p for p in inside if p.is_file()), inside[0])
 
 
 _UNSAFE_ID_CHARS = re.compile(r"[^A-Za-z0-9._-]")
 
 
-def _with_unique_ids(samples: list[AffordanceSample]) -> list[AffordanceSample]:
+def _with_unique_ids(root: Path, samples: list[AffordanceSample]) -> list[AffordanceSample]:
     """Gives each sample its id: the mask path under the root, ``/`` -> ``__``, made unique."""
     taken: set[str] = set()
     result = []
     for sample in samples:
-        relative = sample.mask_path.relative_to(_root_of(sample.mask_path, samples)).with_suffix("")
+        relative = sample.mask_path.relative_to(root).with_suffix("")
         base = _UNSAFE_ID_CHARS.sub("_", "__".join(relative.parts))
         if sample.class_id is not None:
             base = f"{base}__id{sample.class_id}"
@@ -399,3 +422,64 @@ def _with_unique_ids(samples: list[AffordanceSample]) -> list[AffordanceSample]:
         taken.add(sample_id)
         result.append(dataclasses.replace(sample, sample_id=sample_id))
     return result
+
+
+# --------------------------------------------------------------------------------------------
+# Sample -> arrays, with the checks that need the decoded files.
+
+
+def _read_sample(sample: AffordanceSample) -> LoadedSample:
+    for path in (sample.image_path, sample.mask_path, sample.depth_path, sample.camera_path):
+        if path is not None and not path.is_file():
+            raise _Skip("missing file", f"{sample.sample_id}: {path} not found")
+    try:
+        image = read_image(sample.image_path)
+    except DataError as err:
+        raise _Skip("unreadable image", str(err)) from None
+    try:
+        mask = read_mask(sample.mask_path, sample.class_id)
+    except DataError as err:
+        raise _Skip("unreadable mask", str(err)) from None
+    _check_size(sample, "mask", mask, image)
+    if not mask.any():
+        what = f"label == {sample.class_id}" if sample.class_id is not None else "label > 0"
+        raise _Skip("empty mask", f"{sample.mask_path}: no pixel with {what}")
+    intrinsics = extrinsics = depth = None
+    depth_scale = DEFAULT_DEPTH_SCALE
+    if sample.camera_path is not None:
+        intrinsics, extrinsics, depth_scale = _read_camera(sample.camera_path)
+    if sample.depth_path is not None:
+        try:
+            raw = read_label(sample.depth_path)
+        except DataError as err:
+            raise _Skip("unreadable depth", str(err)) from None
+        if raw.dtype not in (np.uint8, np.uint16):
+            raise _Skip("unreadable depth", f"{sample.depth_path}: depth of type {raw.dtype}, expected uint16")
+        _check_size(sample, "depth", raw, image)
+        depth = raw.astype(np.float32) * np.float32(depth_scale)
+    return LoadedSample(sample, image, mask, depth=depth, intrinsics=intrinsics, extrinsics=extrinsics)
+
+
+def _check_size(sample: AffordanceSample, what: str, array: np.ndarray, image: np.ndarray) -> None:
+    if array.shape[:2] != image.shape[:2]:
+        raise _Skip(
+            "size mismatch",
+            f"{sample.sample_id}: {what} is {array.shape[1]}x{array.shape[0]}, "
+            f"image {sample.image_path.name} is {image.shape[1]}x{image.shape[0]}",
+        )
+
+
+def _read_camera(path: Path) -> tuple[np.ndarray, np.ndarray | None, float]:
+    """K (3 x 3), E (4 x 4 camera-to-world, optional) and depth_scale of a camera json."""
+    try:
+        data = json.loads(path.read_text())
+        intrinsics = np.asarray(data["K"], np.float64)
+        extrinsics = np.asarray(data["E"], np.float64) if data.get("E") is not None else None
+        depth_scale = float(data.get("depth_scale", DEFAULT_DEPTH_SCALE))
+    except (OSError, ValueError, TypeError, KeyError) as err:
+        raise _Skip("unreadable camera", f"{path}: {type(err).__name__}: {err}") from None
+    if intrinsics.shape != (3, 3) or (extrinsics is not None and extrinsics.shape != (4, 4)):
+        raise _Skip("unreadable camera", f"{path}: K must be 3x3 and E 4x4")
+    if not (np.isfinite(intrinsics).all() and depth_scale > 0):
+        raise _Skip("unreadable camera", f"{path}: non-finite K or non-positive depth_scale")
+    return intrinsics, extrinsics, depth_scale

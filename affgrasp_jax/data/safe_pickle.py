@@ -3,6 +3,8 @@
 A pickle can ask the loader to import and call any global (``os.system``, ``builtins.eval``...).
 RAGNet's index files are plain lists and dicts of strings and numbers, which need no global at
 all, so the unpickler below refuses every global instead of trying to tell safe ones from unsafe.
+(Pickle protocols 0-2 encode sets and bytes through globals, so those two types load only from
+protocol 3+ files, Python 3's default.)
 """
 
 from __future__ import annotations

@@ -52,6 +52,7 @@ def resize_nearest(mask: np.ndarray, shape: tuple[int, int]) -> np.ndarray:
 def intersection_union(pred: np.ndarray | None, gt: np.ndarray) -> tuple[int, int]:
     """(intersection, union) pixel counts of ``pred`` against ``gt`` at ``gt``'s size.
 
+    Both are (H, W) bool or 0/1 integer masks (anything else is a ValueError naming the array).
     A prediction of another size is resized to the label's size with nearest neighbour first.
     ``pred=None`` is a failed prediction: (0, |gt|).
     """
@@ -117,9 +118,9 @@ class IoUAccumulator:
     def add(
         self, sample_id: str, pred: np.ndarray | None, gt: np.ndarray, subset: str = "all"
     ) -> IoURecord:
-        """Scores one prediction (``None`` = failed) against its ground truth; returns the record."""
+        """Scores one prediction (``None``: failed) against its ground truth; returns its record."""
         if subset == OVERALL:
-            raise ValueError(f"subset name {OVERALL!r} is reserved for the summary over all subsets")
+            raise ValueError(f"subset name {OVERALL!r} is reserved for the summary of all subsets")
         intersection, union = intersection_union(pred, gt)
         record = IoURecord(
             sample_id=sample_id,

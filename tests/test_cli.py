@@ -1,0 +1,117 @@
+"""The ``affgrasp`` command as a user runs it: help, each data command, metrics, quickstart, errors."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import cv2
+import numpy as np
+import pytest
+
+from affgrasp_jax import config as C
+from affgrasp_jax.cli import main
+
+
+def test_help_lists_every_command(capsys):
+    with pytest.raises(SystemExit) as done:
+        main(["--help"])
+    assert done.value.code == 0
+    text = capsys.readouterr().out
+    for command in ("data", "metrics", "quickstart"):
+        assert command in text
+
+
+@pytest.mark.parametrize("argv", [["data", "synth"], ["data", "inspect"], ["data", "prompts"], ["metrics"], ["quickstart"]])
+def test_each_command_has_help_with_examples(argv, capsys):
+    with pytest.raises(SystemExit) as done:
+        main([*argv, "--help"])
+    assert done.value.code == 0
+    assert "examples:" in capsys.readouterr().out
+
+
+def test_console_script_runs():
+    result = subprocess.run([sys.executable, "-m", "affgrasp_jax.cli", "--version"], capture_output=True, text=True)
+    assert result.returncode == 0 and "affgrasp-jax" in result.stdout
+
+
+def test_synth_writes_dataset_and_config(tmp_path, capsys):
+    out = tmp_path / "synth"
+    assert main(["data", "synth", "--preset", "tiny", "--out", str(out), "seed=7", "train=3"]) == 0
+    saved = C.resolve(C.SynthConfig, file=out / "config.yaml")
+    assert saved.seed == 7 and saved.train == 3 and saved.width == 128
+    assert (out / "synth_train.pkl").is_file() and (out / "summary.json").is_file()
+    assert "seed: 7" in capsys.readouterr().out
+
+
+def test_inspect_counts_and_grid(synth_root, tmp_path):
+    out = tmp_path / "inspect"
+    assert main(["data", "inspect", "--root", str(synth_root), "--subset", "synth_val_seen", "--out", str(out), "limit=4"]) == 0
+    report = json.loads((out / "inspect.json").read_text())
+    assert sum(report["classes"].values()) == report["entries"] == C.preset(C.SynthConfig, "tiny").val_seen
+    grid = cv2.imread(str(out / "samples.png"))
+    assert grid is not None and grid.size > 0
+
+
+def test_prompts_one_record_per_sample_and_filter(synth_root, tmp_path):
+    out = tmp_path / "prompts"
+    assert main(["data", "prompts", "--root", str(synth_root), "--subset", "synth_train", "--out", str(out)]) == 0
+    records = [json.loads(line) for line in (out / "prompts.jsonl").read_text().splitlines()]
+    assert len(records) == C.preset(C.SynthConfig, "tiny").train
+    assert all(len(r["boxes"]) >= 1 for r in records)
+    assert main(["data", "prompts", "--root", str(synth_root), "--subset", "synth_train", "--out", str(out),
+                 "--predictor", "box", "prompts.iou_threshold=0.0"]) == 0
+    report = json.loads((out / "prompts_report.json").read_text())
+    assert report["self_consistency"]["kept"] == report["written"] == len(records)
+
+
+def _copy_ground_truth(root, subset_name, pred_dir):
+    from affgrasp_jax.data.ragnet import open_subset
+
+    subset = open_subset(root, subset_name)
+    pred_dir.mkdir(parents=True, exist_ok=True)
+    for loaded in subset.iter_loaded():
+        cv2.imwrite(str(pred_dir / f"{loaded.sample.sample_id}.png"), loaded.mask.astype(np.uint8) * 255)
+    return subset
+
+
+def test_metrics_perfect_and_missing_predictions(synth_root, tmp_path):
+    pred = tmp_path / "pred"
+    subset = _copy_ground_truth(synth_root, "synth_val_novel", pred)
+    assert main(["metrics", "--pred", str(pred), "--root", str(synth_root), "--subset", "synth_val_novel"]) == 0
+    report = json.loads((pred / "metrics_synth_val_novel.json").read_text())
+    assert report["summary"]["synth_val_novel"]["gIoU"] == pytest.approx(1.0, abs=1e-4)
+    assert report["missing_predictions"] == 0
+    first = sorted(pred.glob("*.png"))[0]
+    first.unlink()
+    assert main(["metrics", "--pred", str(pred), "--root", str(synth_root), "--subset", "synth_val_novel",
+                 "--convention", "visionreasoner"]) == 0
+    report = json.loads((pred / "metrics_synth_val_novel.json").read_text())
+    n = len(subset)
+    assert report["missing_predictions"] == 1
+    assert report["summary"]["synth_val_novel"]["gIoU"] == pytest.approx((n - 1) / n, abs=1e-4)
+
+
+def test_quickstart_tiny_end_to_end(tmp_path):
+    out = tmp_path / "quick"
+    assert main(["quickstart", "--preset", "tiny", "--out", str(out)]) == 0
+    report = json.loads((out / "report.json").read_text())
+    for name in C.QuickstartConfig().subsets:
+        row = report["box_baseline"][name]
+        assert row["missing"] == 0 and 0.0 < row["gIoU"] < 1.0 and 0.0 < row["cIoU"] < 1.0
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["data", "inspect", "--root", "{root}", "--subset", "no_such_subset"], "no_such_subset"),
+        (["data", "synth", "--out", "{tmp}/x", "widht=3"], "widht"),
+        (["metrics", "--root", "{root}", "--subset", "synth_val_seen"], "pred_dir"),
+        (["data", "inspect", "--root", "{tmp}/empty", "--subset", "handal_mini"], "handal_mini_val.pkl"),
+    ],
+)
+def test_bad_input_is_a_clear_error(argv, message, synth_root, tmp_path, capsys):
+    argv = [a.format(root=synth_root, tmp=tmp_path) for a in argv]
+    assert main(argv) == 2
+    assert message in capsys.readouterr().err
