@@ -105,10 +105,11 @@ def test_quickstart_tiny_end_to_end(tmp_path):
 @pytest.mark.parametrize(
     "argv, message",
     [
-        (["data", "inspect", "--root", "{root}", "--subset", "no_such_subset"], "no_such_subset"),
+        (["data", "inspect", "--root", "{root}", "--subset", "no_such_subset", "--out", "{tmp}/o"], "no_such_subset"),
         (["data", "synth", "--out", "{tmp}/x", "widht=3"], "widht"),
         (["metrics", "--root", "{root}", "--subset", "synth_val_seen"], "pred_dir"),
-        (["data", "inspect", "--root", "{tmp}/empty", "--subset", "handal_mini"], "handal_mini_val.pkl"),
+        (["data", "inspect", "--root", "{tmp}/missing", "--subset", "handal_mini", "--out", "{tmp}/o"], "is not a directory"),
+        (["data", "inspect", "--root", "{tmp}", "--subset", "handal_mini", "--out", "{tmp}/o"], "handal_mini_val.pkl"),
     ],
 )
 def test_bad_input_is_a_clear_error(argv, message, synth_root, tmp_path, capsys):

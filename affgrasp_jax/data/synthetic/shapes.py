@@ -2,9 +2,10 @@
 
 Every primitive lives in its own local frame (centre ``centre``, axes the columns of ``rotation``)
 and is intersected there, so one routine per shape covers every pose. Rays are the rows of a
-``(N, 3)`` array of unit directions from one shared origin (the camera centre); an intersection
-returns the distance ``t`` along each ray (``inf`` on a miss) and the unit world normal of the
-hit. The camera is always outside every primitive, so the nearest root is the visible surface.
+``(N, 3)`` array of unit directions from one shared origin (the camera centre) or from one origin
+each (shadow rays); an intersection returns the distance ``t`` along each ray (``inf`` on a miss)
+and the unit world normal of the hit. Ray origins are always outside the primitives, so the
+nearest root is the visible surface.
 """
 
 from __future__ import annotations
@@ -30,14 +31,18 @@ class Primitive:
         )
 
     def intersect(self, origin: np.ndarray, dirs: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """``(t, normal)`` of the first hit of each ray; ``t`` is ``inf`` where the ray misses."""
-        p = (origin - self.centre) @ self.rotation  # the origin in local coordinates, (3,)
+        """``(t, normal)`` of the first hit of each ray; ``t`` is ``inf`` where the ray misses.
+
+        ``origin`` is one point ``(3,)`` shared by all rays or one per ray ``(N, 3)``; ``dirs``
+        are unit directions ``(N, 3)``.
+        """
+        p = (origin - self.centre) @ self.rotation  # the origin(s) in local coordinates
         q = dirs @ self.rotation  # local directions, (N, 3)
         p = np.broadcast_to(p, q.shape)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             t, normal = self._local_hit(p, q)
-        t = np.where(np.isfinite(t) & (t > _EPS), t, np.inf)
-        return t, normal @ self.rotation.T
+            normal = normal @ self.rotation.T  # NaN on misses, never read
+        return np.where(np.isfinite(t) & (t > _EPS), t, np.inf), normal
 
     def surface_distance(self, points: np.ndarray) -> np.ndarray:
         """Signed distance (metres, negative inside) of world points ``(N, 3)`` to the surface."""
@@ -63,6 +68,13 @@ def _near_root(a: np.ndarray, b: np.ndarray, c: np.ndarray) -> np.ndarray:
     """Smaller root of ``a t^2 + b t + c``; NaN where there is none (the ray misses)."""
     disc = b * b - 4.0 * a * c
     return (-b - np.sqrt(np.where(disc >= 0.0, disc, np.nan))) / (2.0 * a)
+
+
+def _first_hit(ts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Per ray (column), the index and distance of the nearest valid hit among ``ts`` (K, N)."""
+    ts = np.where(np.isfinite(ts) & (ts > _EPS), ts, np.inf)
+    which = np.argmin(ts, axis=0)
+    return which, ts[which, np.arange(ts.shape[1])]
 
 
 def _sphere_hit(p: np.ndarray, q: np.ndarray, centre_z: float, radius: float) -> np.ndarray:
@@ -121,10 +133,7 @@ class Cylinder(Primitive):
             t = (sign * self.half_height - p[:, 2]) / q[:, 2]
             x, y = p[:, 0] + t * q[:, 0], p[:, 1] + t * q[:, 1]
             caps.append(np.where(x * x + y * y <= self.radius**2, t, np.nan))
-        ts = np.stack([side, *caps])
-        ts = np.where(np.isfinite(ts) & (ts > _EPS), ts, np.inf)
-        which = np.argmin(ts, axis=0)
-        t = ts[which, np.arange(len(which))]
+        which, t = _first_hit(np.stack([side, *caps]))
         hit = p + t[:, None] * q
         normal = np.stack([hit[:, 0], hit[:, 1], np.zeros_like(t)], axis=1) / self.radius
         normal[which == 1] = (0.0, 0.0, -1.0)
@@ -148,10 +157,9 @@ class Capsule(Primitive):
         return np.array([self.radius, self.radius, self.half_length + self.radius])
 
     def _local_hit(self, p, q):
-        ts = np.stack([_side_hit(p, q, self.radius, self.half_length),
-                       _sphere_hit(p, q, -self.half_length, self.radius),
-                       _sphere_hit(p, q, self.half_length, self.radius)])
-        t = np.nanmin(np.where(ts > _EPS, ts, np.nan), axis=0) if len(p) else ts[0]
+        _, t = _first_hit(np.stack([_side_hit(p, q, self.radius, self.half_length),
+                                    _sphere_hit(p, q, -self.half_length, self.radius),
+                                    _sphere_hit(p, q, self.half_length, self.radius)]))
         hit = p + t[:, None] * q
         axis_point = np.clip(hit[:, 2], -self.half_length, self.half_length)
         normal = hit - np.stack([np.zeros_like(t), np.zeros_like(t), axis_point], axis=1)
@@ -186,23 +194,6 @@ class Box(Primitive):
     def _local_distance(self, p):
         d = np.abs(p) - self.half
         return np.linalg.norm(np.maximum(d, 0.0), axis=1) + np.minimum(d.max(axis=1), 0.0)
-
-
-@dataclasses.dataclass(frozen=True, eq=False)
-class Plane(Primitive):
-    """Infinite plane through ``centre`` with normal = the local z axis (``rotation[:, 2]``)."""
-
-    def half_extent(self) -> np.ndarray:
-        return np.full(3, np.inf)
-
-    def _local_hit(self, p, q):
-        t = -p[:, 2] / q[:, 2]
-        normal = np.zeros_like(q)
-        normal[:, 2] = np.where(q[:, 2] < 0.0, 1.0, -1.0)  # face the viewer
-        return t, normal
-
-    def _local_distance(self, p):
-        return p[:, 2]
 
 
 def frame_from_axis(axis: np.ndarray) -> np.ndarray:
