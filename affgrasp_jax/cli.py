@@ -42,10 +42,9 @@ def _resolve(args: argparse.Namespace, cls: type, flag_overrides: dict[str, Any]
     return C.resolve(cls, args.preset, args.config, [*args.overrides, *extra])
 
 
-def _start(cfg: Any, out_dir: Path | None) -> None:
+def _start(cfg: Any, out_dir: Path) -> None:
     print("config:\n" + textwrap.indent(C.dumps(cfg), "  "), end="")
-    if out_dir is not None:
-        C.save(cfg, Path(out_dir) / "config.yaml")
+    C.save(cfg, Path(out_dir) / "config.yaml")
 
 
 def _write_json(path: Path, data: Any) -> Path:
@@ -164,7 +163,7 @@ def cmd_metrics(args: argparse.Namespace) -> int:
     if not cfg.pred_dir:
         raise C.ConfigError("pred_dir is not set: pass --pred DIR (a folder of <sample_id>.png masks)")
     out = Path(args.out) if args.out else Path(cfg.pred_dir)
-    _start(cfg, None)
+    _start(cfg, out)
     subset = _open(cfg.data)
     summary, records, missing = score_folder(Path(cfg.pred_dir), subset.iter_loaded(), cfg.metrics.convention, cfg.data.subset)
     report = {"subset": cfg.data.subset, "convention": cfg.metrics.convention, "summary": summary,
