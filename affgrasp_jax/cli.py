@@ -230,6 +230,92 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
 
 
 # --------------------------------------------------------------------------------------------
+# affgrasp grasp
+
+
+def cmd_grasp(args: argparse.Namespace) -> int:
+    from affgrasp_jax.grasp import GraspConfig, GraspError, grasp_scene, render_grasp_view, write_png
+    from affgrasp_jax.grasp.candidates import load_candidates
+    from affgrasp_jax.grasp.files import read_depth, read_matrix
+
+    cfg = _resolve(args, GraspConfig, {"depth_scale": args.depth_scale})
+    out = Path(args.out)
+    if args.depth is None:
+        given = [flag for flag, value in (("--rgb", args.rgb), ("--intrinsics", args.intrinsics),
+                                          ("--extrinsics", args.extrinsics), ("--mask", args.mask)) if value]
+        if given:
+            raise C.ConfigError(f"{', '.join(given)} given without --depth: pass --depth, or none of them for the synthetic scene")
+        rgb, depth, K, E, mask = _synthetic_grasp_scene(args.scene_class, args.scene_seed, out)
+        cfg = C.from_dict(type(cfg), {"depth_scale": 1.0}, base=cfg)  # the scene's depth is in metres
+    else:
+        if args.intrinsics is None or args.mask is None:
+            raise C.ConfigError("--depth needs --intrinsics K and --mask PNG (the target part's mask)")
+        depth = read_depth(args.depth)
+        K = read_matrix(args.intrinsics, (3, 3))
+        E = read_matrix(args.extrinsics, (4, 4)) if args.extrinsics else np.eye(4)
+        mask = _read_grasp_mask(args.mask)
+        rgb = _read_grasp_rgb(args.rgb, depth)
+    _start(cfg, out)
+    candidates = None
+    if args.candidates:
+        candidates = load_candidates(args.candidates, camera_to_world=E if args.candidates_frame == "camera" else None)
+        print(f"imported {len(candidates)} candidates from {args.candidates} ({args.candidates_frame} frame)")
+    try:
+        result = grasp_scene(depth, K, mask, E, candidates=candidates, cfg=cfg)
+    except GraspError as err:
+        raise C.ConfigError(str(err)) from err
+    report = result.to_dict()
+    _write_json(out / "grasp.json", report)
+    view = write_png(out / "grasp.png", render_grasp_view(rgb, K, mask, result.grasps, E))
+    print(f"mode {result.mode}: {result.status}" + (f" ({result.message})" if result.message else ""))
+    print("grasps left after each stage: " + ", ".join(f"{k} {v}" for k, v in result.counts.items()))
+    if report["best"] is not None:
+        best = report["best"]
+        print(f"best grasp: score {best['score']:.3f}, width {best['width'] * 100:.1f} cm, IoU {best['iou']:.3f}, "
+              f"centre {np.round(best['translation'], 3).tolist()} m")
+    print(f"wrote {out / 'grasp.json'} and {view}")
+    return 0
+
+
+def _synthetic_grasp_scene(object_class: str, seed: int, out: Path) -> tuple[np.ndarray, ...]:
+    """A synthetic tabletop scene whose target part of ``object_class`` is to be grasped."""
+    from affgrasp_jax.data.synthetic import CLASSES, render_scene
+    from affgrasp_jax.grasp import write_png
+
+    if object_class not in CLASSES:
+        raise C.ConfigError(f"unknown scene class {object_class!r}; known: {', '.join(CLASSES)}")
+    scene = render_scene(np.random.default_rng(seed), list(CLASSES), 640, 480, target_class=object_class)
+    target = scene.target
+    print(f"synthetic scene (seed {seed}): target the {target.target_part} of the {target.colour} {target.object_class}, "
+          f"{len(scene.objects)} objects")
+    out.mkdir(parents=True, exist_ok=True)
+    write_png(out / "scene_rgb.png", scene.rgb)
+    cv2.imwrite(str(out / "scene_mask.png"), scene.target_mask.astype(np.uint8) * 255)
+    np.save(out / "scene_depth.npy", scene.depth)
+    _write_json(out / "scene_K.json", scene.K.tolist())
+    _write_json(out / "scene_E.json", scene.E.tolist())
+    return scene.rgb, scene.depth, scene.K, scene.E, scene.target_mask
+
+
+def _read_grasp_mask(path: str) -> np.ndarray:
+    from affgrasp_jax.data.sample import read_mask
+
+    return read_mask(Path(path))
+
+
+def _read_grasp_rgb(path: str | None, depth: np.ndarray) -> np.ndarray:
+    """The RGB image for the view; without one, the depth drawn in grey."""
+    from affgrasp_jax.data.sample import read_image
+
+    if path is not None:
+        return read_image(Path(path))
+    finite = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float64)
+    scale = finite.max() or 1.0
+    grey = (255 * (1 - finite / scale)).astype(np.uint8)
+    return np.repeat(grey[..., None], 3, axis=-1)
+
+
+# --------------------------------------------------------------------------------------------
 # The parser
 
 
@@ -246,6 +332,11 @@ EXAMPLES = {
     "metrics": """examples:
   affgrasp metrics --pred runs/pred/handal_mini --root /data/ragnet --subset handal_mini
   affgrasp metrics --pred runs/pred --root runs/synth --subset synth_val_seen --convention visionreasoner""",
+    "grasp": """examples:
+  affgrasp grasp                                   # a synthetic scene: grasp the mug's handle
+  affgrasp grasp --scene-class pot mode=affordancenet
+  affgrasp grasp --rgb rgb.png --depth depth.png --depth-scale 0.001 --intrinsics K.json \\
+                 --extrinsics E.txt --mask handle.png --candidates grasps.npy --candidates-frame camera""",
     "quickstart": """examples:
   affgrasp quickstart
   affgrasp quickstart --preset tiny --out /tmp/quick metrics.convention=visionreasoner""",
@@ -296,6 +387,25 @@ def build_parser() -> argparse.ArgumentParser:
     metrics.add_argument("--out", type=Path, help="folder for metrics_SUBSET.json (default: the predictions folder)")
     _add_config_args(metrics, C.ScoreConfig)
     metrics.set_defaults(run=cmd_metrics)
+
+    grasp = commands.add_parser("grasp", help="the best grasp on a masked part of an RGB-D scene (JSON + PNG view)",
+                                epilog=EXAMPLES["grasp"], formatter_class=fmt)
+    grasp.add_argument("--rgb", help="colour image for the view (optional)")
+    grasp.add_argument("--depth", help="depth image (.npy, 16-bit PNG/TIFF); without it a synthetic scene is used")
+    grasp.add_argument("--depth-scale", type=float, help="metres per raw depth unit (0.001 for millimetre PNGs)")
+    grasp.add_argument("--intrinsics", help="3 x 3 K (.npy, .json list or {fx, fy, cx, cy}, or text)")
+    grasp.add_argument("--extrinsics", help="4 x 4 camera-to-world E (default: identity)")
+    grasp.add_argument("--mask", help="PNG mask of the target part (foreground > 0)")
+    grasp.add_argument("--candidates", help="grasp candidates: graspnetAPI .npy (N x 17) or Contact-GraspNet .npz")
+    grasp.add_argument("--candidates-frame", choices=["camera", "world"], default="camera",
+                       help="frame of the imported candidates (default: %(default)s, as grasp networks write them)")
+    grasp.add_argument("--scene-class", default="mug", help="synthetic scene: the target object's class (default: %(default)s)")
+    grasp.add_argument("--scene-seed", type=int, default=0, help="synthetic scene: its seed (default: %(default)s)")
+    grasp.add_argument("--out", type=Path, default=Path("runs/grasp"), help="output folder (default: %(default)s)")
+    from affgrasp_jax.grasp.config import GraspConfig
+
+    _add_config_args(grasp, GraspConfig)
+    grasp.set_defaults(run=cmd_grasp)
 
     quick = commands.add_parser("quickstart", help="the embedded default run: synthetic data, prompts, baseline evaluation",
                                 epilog=EXAMPLES["quickstart"], formatter_class=fmt)

@@ -116,3 +116,37 @@ def test_bad_input_is_a_clear_error(argv, message, synth_root, tmp_path, capsys)
     argv = [a.format(root=synth_root, tmp=tmp_path) for a in argv]
     assert main(argv) == 2
     assert message in capsys.readouterr().err
+
+
+def test_grasp_synthetic_default_then_the_same_scene_from_files(tmp_path):
+    synthetic = tmp_path / "synthetic"
+    assert main(["grasp", "--preset", "fast", "--out", str(synthetic)]) == 0
+    report = json.loads((synthetic / "grasp.json").read_text())
+    assert report["status"] == "ok" and report["best"]["iou"] > 0
+    view = cv2.imread(str(synthetic / "grasp.png"))
+    assert view.shape == (480, 640, 3)
+
+    from_files = tmp_path / "files"
+    assert main(["grasp", "--preset", "fast", "--out", str(from_files),
+                 "--rgb", str(synthetic / "scene_rgb.png"), "--depth", str(synthetic / "scene_depth.npy"),
+                 "--intrinsics", str(synthetic / "scene_K.json"), "--extrinsics", str(synthetic / "scene_E.json"),
+                 "--mask", str(synthetic / "scene_mask.png"), "--depth-scale", "1"]) == 0
+    again = json.loads((from_files / "grasp.json").read_text())
+    np.testing.assert_allclose(again["best"]["pose"], report["best"]["pose"], atol=1e-6)
+    assert again["counts"] == report["counts"]
+
+
+def test_grasp_empty_mask_and_bad_flags(tmp_path, capsys):
+    synthetic = tmp_path / "synthetic"
+    assert main(["grasp", "--preset", "fast", "--out", str(synthetic), "--scene-class", "can"]) == 0
+    cv2.imwrite(str(tmp_path / "empty.png"), np.zeros((480, 640), np.uint8))
+    files = ["--depth", str(synthetic / "scene_depth.npy"), "--intrinsics", str(synthetic / "scene_K.json"),
+             "--depth-scale", "1", "--out", str(tmp_path / "empty")]
+    assert main(["grasp", "--preset", "fast", *files, "--mask", str(tmp_path / "empty.png")]) == 0
+    assert json.loads((tmp_path / "empty" / "grasp.json").read_text())["status"] == "no_target"
+    assert main(["grasp", "--mask", str(tmp_path / "empty.png"), "--out", str(tmp_path / "x")]) == 2
+    assert "--mask given without --depth" in capsys.readouterr().err
+    assert main(["grasp", *files]) == 2
+    assert "--mask PNG" in capsys.readouterr().err
+    assert main(["grasp", "--scene-class", "teapot", "--out", str(tmp_path / "x")]) == 2
+    assert "unknown scene class 'teapot'" in capsys.readouterr().err

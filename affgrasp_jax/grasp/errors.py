@@ -1,0 +1,7 @@
+"""The one error type of the grasp module."""
+
+from __future__ import annotations
+
+
+class GraspError(ValueError):
+    """Input the grasp module cannot work with: a wrong shape, a bad pose, no valid depth, ..."""
