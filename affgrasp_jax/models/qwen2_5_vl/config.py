@@ -63,7 +63,11 @@ class TextConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Qwen2_5_VLConfig:
-    """The whole model; ``dtype`` is the compute dtype, ``param_dtype`` the stored weights' dtype."""
+    """The whole model; ``dtype`` is the compute dtype, ``param_dtype`` the stored weights' dtype.
+
+    ``remat`` recomputes each decoder layer's activations in the backward pass (gradient
+    checkpointing) instead of keeping them: less memory for training, same numbers.
+    """
 
     vision: VisionConfig = VisionConfig()
     text: TextConfig = TextConfig()
@@ -74,6 +78,7 @@ class Qwen2_5_VLConfig:
     vision_end_token_id: int = 151653
     dtype: str = "float32"
     param_dtype: str = "float32"
+    remat: bool = False
 
     def __post_init__(self) -> None:
         validate(self)

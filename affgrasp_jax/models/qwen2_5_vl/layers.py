@@ -1,0 +1,57 @@
+"""Layers shared by the vision tower and the text decoder: RMSNorm, the gated-SiLU MLP, linear factory."""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import nnx
+
+
+def f32_accumulating_dot(lhs: jax.Array, rhs: jax.Array, dimension_numbers, precision=None, **kwargs) -> jax.Array:
+    """``lax.dot_general`` accumulating in float32, result in the input dtype.
+
+    For bfloat16 this is both closer to torch (which accumulates in float32) and, on CPU, about
+    twice as fast as a bfloat16-output dot; for float32 it is the plain dot.
+    """
+    out = jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision, preferred_element_type=jnp.float32, **kwargs)
+    return out.astype(lhs.dtype)
+
+
+def linear(in_features: int, out_features: int, *, bias: bool, dtype, param_dtype, rngs: nnx.Rngs) -> nnx.Linear:
+    """An ``nnx.Linear`` (kernel stored (in, out), the transpose of torch's weight)."""
+    return nnx.Linear(
+        in_features, out_features, use_bias=bias, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
+        kernel_init=nnx.initializers.normal(0.02), dot_general=f32_accumulating_dot,
+    )
+
+
+class RMSNorm(nnx.Module):
+    """``weight * x / rms(x)``, normalised in float32 and cast back to the input dtype before scaling."""
+
+    def __init__(self, dim: int, eps: float, *, param_dtype) -> None:
+        self.weight = nnx.Param(jnp.ones((dim,), param_dtype))
+        self.eps = eps
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        h = x.astype(jnp.float32)
+        h = h * jax.lax.rsqrt(jnp.mean(h * h, axis=-1, keepdims=True) + self.eps)
+        return self.weight[...].astype(x.dtype) * h.astype(x.dtype)
+
+
+class GatedMLP(nnx.Module):
+    """``down(silu(gate(x)) * up(x))``; the vision tower's has biases, the decoder's has none."""
+
+    def __init__(self, hidden: int, intermediate: int, *, bias: bool, dtype, param_dtype, rngs: nnx.Rngs) -> None:
+        kw = dict(bias=bias, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.gate_proj = linear(hidden, intermediate, **kw)
+        self.up_proj = linear(hidden, intermediate, **kw)
+        self.down_proj = linear(intermediate, hidden, **kw)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        return self.down_proj(jax.nn.silu(self.gate_proj(x)) * self.up_proj(x))
+
+
+def masked_softmax(scores: jax.Array, mask: jax.Array, dtype) -> jax.Array:
+    """float32 softmax over the last axis where ``mask`` is True, cast to ``dtype``."""
+    scores = jnp.where(mask, scores.astype(jnp.float32), jnp.finfo(jnp.float32).min)
+    return jax.nn.softmax(scores, axis=-1).astype(dtype)

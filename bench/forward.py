@@ -1,0 +1,107 @@
+"""Forward pass of Qwen2.5-VL ``bench-small``: our jitted forward vs transformers' on the same weights.
+
+A batch of 4 rows, each one 224 x 224 image (64 image tokens) and 96 text tokens, float32 and
+bfloat16. Times are the median of several warm runs (ours after compilation). The LAST line printed
+is one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import json
+import statistics
+import sys
+import tempfile
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import torch
+import transformers
+from flax import nnx
+
+from affgrasp_jax.config import preset
+from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs, to_hf_config
+
+ROWS, TEXT_TOKENS, IMAGE_SIDE, REPEATS = 4, 96, 224, 5
+
+
+def batch(cfg: Qwen2_5_VLConfig) -> dict[str, np.ndarray]:
+    side = IMAGE_SIDE // cfg.vision.patch_size
+    grids = np.asarray([[1, side, side]] * ROWS)
+    pads = side * side // cfg.vision.spatial_merge_size**2
+    rng = np.random.RandomState(0)
+    rows = []
+    for _ in range(ROWS):
+        text = rng.randint(0, 30000, TEXT_TOKENS)
+        rows.append(np.concatenate([text[:8], [cfg.vision_start_token_id], [cfg.image_token_id] * pads, [cfg.vision_end_token_id], text[8:]]))
+    ids = np.stack(rows).astype(np.int64)
+    pixels = rng.randn(ROWS * side * side, cfg.vision.patch_dim).astype(np.float32)
+    return {"input_ids": ids, "pixel_values": pixels, "image_grid_thw": grids}
+
+
+def median_time(fn) -> float:
+    fn()  # warm-up (compilation for ours)
+    times = []
+    for _ in range(REPEATS):
+        start = time.perf_counter()
+        fn()
+        times.append(time.perf_counter() - start)
+    return statistics.median(times)
+
+
+def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> tuple[float, np.ndarray]:
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(folder, dtype=dtype)
+    graphdef, state = nnx.split(model)
+    prepared = prepare_inputs(model.config, inputs["input_ids"], None, inputs["image_grid_thw"])
+    args = {
+        "input_ids": jnp.asarray(inputs["input_ids"]),
+        "attention_mask": jnp.ones(inputs["input_ids"].shape, jnp.int32),
+        "pixel_values": jnp.asarray(inputs["pixel_values"]),
+        "position_ids": prepared["position_ids"],
+        "vision_layout": prepared["vision_layout"],
+    }
+    run = jax.jit(lambda s, x: forward(graphdef, s, **x).logits)
+    seconds = median_time(lambda: run(state, args).block_until_ready())
+    return seconds, np.asarray(run(state, args).astype(jnp.float32))
+
+
+def time_reference(model, dtype, inputs: dict[str, np.ndarray]) -> tuple[float, np.ndarray]:
+    model = model.to(dtype)
+    args = {
+        "input_ids": torch.tensor(inputs["input_ids"]),
+        "pixel_values": torch.tensor(inputs["pixel_values"]).to(dtype),
+        "image_grid_thw": torch.tensor(inputs["image_grid_thw"]),
+        "mm_token_type_ids": torch.tensor((inputs["input_ids"] == model.config.image_token_id).astype(np.int64)),
+    }
+
+    def call():
+        with torch.no_grad():
+            return model(**args).logits
+
+    seconds = median_time(call)
+    return seconds, call().float().numpy()
+
+
+def main() -> None:
+    cfg = preset(Qwen2_5_VLConfig, "bench-small")
+    torch.manual_seed(0)
+    reference = transformers.Qwen2_5_VLForConditionalGeneration(transformers.Qwen2_5_VLConfig(**to_hf_config(cfg))).eval()
+    inputs = batch(cfg)
+    figures = {"bench": "forward"}
+    with tempfile.TemporaryDirectory() as folder:
+        reference.save_pretrained(folder)
+        for name, ours_dtype, torch_dtype in (("f32", "float32", torch.float32), ("bf16", "bfloat16", torch.bfloat16)):
+            ours_s, ours_logits = time_ours(folder, ours_dtype, inputs)
+            ref_s, ref_logits = time_reference(reference, torch_dtype, inputs)
+            diff = float(np.abs(ours_logits - ref_logits).max())
+            print(f"{name}: ours {ours_s * 1e3:.1f} ms, transformers {ref_s * 1e3:.1f} ms, max abs logit diff {diff:.2e}", file=sys.stderr)
+            figures.update({f"ours_{name}_s": round(ours_s, 4), f"ref_{name}_s": round(ref_s, 4),
+                            f"ratio_{name}": round(ref_s / ours_s, 3), f"max_abs_diff_{name}": diff})
+    figures.update(torch_threads=torch.get_num_threads(), jax=jax.__version__, torch=torch.__version__,
+                   transformers=transformers.__version__)
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()

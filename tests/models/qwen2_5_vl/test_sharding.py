@@ -1,0 +1,74 @@
+"""Sharded logits on 8 fake CPU devices equal single-device logits (run in a subprocess: XLA_FLAGS must
+be set before jax starts, and the rest of the suite keeps one device)."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+
+SCRIPT = textwrap.dedent(
+    """
+    import sys, tempfile
+    import jax, jax.numpy as jnp, numpy as np
+    from flax import nnx
+    from affgrasp_jax.config import preset
+    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs
+    from affgrasp_jax.parallel.mesh import make_mesh
+    from affgrasp_jax.parallel.partition import QWEN2_5_VL_RULES, batch_sharding, shard_state
+
+    assert len(jax.devices()) == 8, jax.devices()
+    jax.config.update("jax_default_matmul_precision", "highest")
+    cfg = preset(Qwen2_5_VLConfig, "tiny")
+    model = Qwen2_5_VLForConditionalGeneration(cfg, rngs=nnx.Rngs(0))
+    grids = [(1, 4, 4), (1, 4, 8), (1, 2, 4), (1, 4, 4)]
+    rows = [[3, 98] + [100] * (h * w // 4) + [99, 5, 6] for _, h, w in grids]
+    width = max(map(len, rows))
+    ids = np.zeros((4, width), np.int64); mask = np.zeros_like(ids)
+    for i, r in enumerate(rows):
+        ids[i, width - len(r):] = r; mask[i, width - len(r):] = 1
+    pixels = np.random.RandomState(0).randn(sum(h * w for _, h, w in grids), cfg.vision.patch_dim).astype(np.float32)
+    prep = prepare_inputs(cfg, ids, mask, grids)
+    inputs = dict(input_ids=ids, attention_mask=mask, pixel_values=pixels,
+                  position_ids=prep["position_ids"], vision_layout=prep["vision_layout"])
+    graphdef, state = nnx.split(model)
+    run = jax.jit(lambda s, x: forward(graphdef, s, **x).logits)
+    single = np.asarray(run(state, jax.tree.map(jnp.asarray, inputs)))
+
+    mesh = make_mesh(data=2, fsdp=2, tensor=2)
+    sharded_state = shard_state(state, mesh, QWEN2_5_VL_RULES)
+    specs = {str(v.get_value().sharding.spec) for _, v in nnx.to_flat_state(sharded_state)}
+    assert len(specs) > 2, specs
+    x = dict(inputs)
+    x["input_ids"] = jax.device_put(ids, batch_sharding(mesh, 2))
+    x["attention_mask"] = jax.device_put(mask, batch_sharding(mesh, 2))
+    x["position_ids"] = jax.device_put(prep["position_ids"], batch_sharding(mesh, 3, batch_axis=1))
+    x = jax.tree.map(jnp.asarray, x)
+    sharded = run(sharded_state, x)
+    assert len(sharded.sharding.device_set) == 8
+    d1 = float(np.abs(np.asarray(sharded) - single).max())
+
+    folder = tempfile.mkdtemp()
+    model.save_pretrained(folder)
+    loaded = Qwen2_5_VLForConditionalGeneration.from_pretrained(folder, mesh=mesh)
+    g2, s2 = nnx.split(loaded)
+    q = nnx.to_flat_state(s2)
+    kernel = [v for p, v in q if p[-2:] == ("q_proj", "kernel")][0].get_value()
+    assert kernel.sharding.spec == jax.sharding.PartitionSpec("fsdp", "tensor"), kernel.sharding
+    d2 = float(np.abs(np.asarray(run(s2, x)) - single).max())
+    print(f"DIFFS {d1:.3e} {d2:.3e}")
+    assert d1 <= 2e-5 and d2 <= 2e-5
+    """
+)
+
+
+def test_sharded_logits_equal_single_device(tmp_path):
+    script = tmp_path / "sharded.py"
+    script.write_text(SCRIPT)
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+    result = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+    diffs = [line for line in result.stdout.splitlines() if line.startswith("DIFFS")]
+    print(diffs[0])
+    assert diffs
