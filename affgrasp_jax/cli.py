@@ -199,7 +199,7 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
     started = time.perf_counter()
     root = out / "data"
     synth = generate(cfg.synth, root)
-    print(f"[1/3] synthetic dataset: {synth['total'] if 'total' in synth else synth} under {root}")
+    print(f"[1/3] synthetic dataset: {synth['total']} samples under {root}")
 
     train = open_subset(root, "synth_train")
     _, consistency = self_consistency_filter(

@@ -40,20 +40,27 @@ class Attention(nnx.Module):
         cos: jax.Array,
         sin: jax.Array,
         mask: jax.Array,
-        cached: tuple[jax.Array, jax.Array, jax.Array] | None,
+        cached: tuple[jax.Array, jax.Array, int, jax.Array] | None,
     ) -> tuple[jax.Array, tuple[jax.Array, jax.Array] | None]:
-        """``mask`` (B, T, K) says which of the K keys each of the T queries sees; ``cached`` = (k, v, write slot)."""
+        """``mask`` (B, T, K) says which of the K keys each of the T queries sees.
+
+        ``cached`` = (keys, values of every layer, this layer's index, write slot): the new keys and
+        values are written into the all-layer arrays in place, so a decode step moves only the new
+        token's entries instead of copying the whole cache.
+        """
         b, t, _ = x.shape
         q = apply_rotary(self.q_proj(x).reshape(b, t, self.num_heads, self.head_dim), cos, sin)
         k = apply_rotary(self.k_proj(x).reshape(b, t, self.num_kv, self.head_dim), cos, sin)
         v = self.v_proj(x).reshape(b, t, self.num_kv, self.head_dim)
         new_cache = None
         if cached is not None:
-            past_k, past_v, slot = cached
-            k = jax.lax.dynamic_update_slice_in_dim(past_k, k.astype(past_k.dtype), slot, axis=1)
-            v = jax.lax.dynamic_update_slice_in_dim(past_v, v.astype(past_v.dtype), slot, axis=1)
-            new_cache = (k, v)
-            k, v = k.astype(x.dtype), v.astype(x.dtype)
+            all_k, all_v, layer, slot = cached
+            zero = jnp.zeros((), jnp.int32)
+            where = (jnp.asarray(layer, jnp.int32), zero, slot, zero, zero)
+            all_k = jax.lax.dynamic_update_slice(all_k, k[None].astype(all_k.dtype), where)
+            all_v = jax.lax.dynamic_update_slice(all_v, v[None].astype(all_v.dtype), where)
+            new_cache = (all_k, all_v)
+            k, v = all_k[layer].astype(x.dtype), all_v[layer].astype(x.dtype)
         groups = self.num_heads // self.num_kv
         q = q.reshape(b, t, self.num_kv, groups, self.head_dim)
         scores = jnp.einsum("btngd,bsnd->bngts", q, k, preferred_element_type=jnp.float32) * self.head_dim**-0.5
@@ -114,20 +121,19 @@ class TextModel(nnx.Module):
         cos, sin = mrope_cos_sin(position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.cfg.mrope_section, self.dtype)
         x = inputs_embeds
         hidden = [x] if output_hidden_states else None
-        keys, values = [], []
+        keys, values = (None, None) if cache is None else (cache.keys, cache.values)
         run = _run_layer_remat if self.remat else _run_layer
         for i, layer in enumerate(self.layers):
-            cached = None if cache is None else (cache.keys[i], cache.values[i], start)
+            cached = None if cache is None else (keys, values, i, start)
             x, kv = run(layer, x, cos, sin, mask, cached)
             if kv is not None:
-                keys.append(kv[0])
-                values.append(kv[1])
+                keys, values = kv
             if hidden is not None:
                 hidden.append(x)
         x = self.norm(x)
         if hidden is not None:
             hidden[-1] = x  # transformers reports the last layer's output after the final norm
-        new_cache = None if cache is None else KVCache(keys=jnp.stack(keys), values=jnp.stack(values), index=start + t)
+        new_cache = None if cache is None else KVCache(keys=keys, values=values, index=start + t)
         return x, None if hidden is None else tuple(hidden), new_cache
 
 
