@@ -1,0 +1,180 @@
+"""Group rollout of Qwen2.5-VL ``bench-small``: our jitted engine vs transformers' ``generate`` on the same weights.
+
+4 prompts, each one 224 x 224 image (64 image tokens) and 96 text tokens; G = 8 samples per prompt;
+exactly 128 new tokens per sample (no stop tokens) at temperature 1 without truncation; float32 and
+bfloat16. Reports generated tokens per second, the prefill / decode split, and per decode step the
+memory-bound floor (bytes of weights + KV cache read per step / this machine's measured memory
+bandwidth) and the compute-bound floor (matmul FLOPs per step / this machine's measured rate for a
+matmul of the LM head's shape) next to the measured step time. transformers runs ``REF_NEW_TOKENS``
+new tokens (lower it to fit a slow machine's time budget; its tokens/s is then over that many). The
+LAST line printed is one JSON object with the figures.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import statistics
+import sys
+import tempfile
+import time
+
+import jax
+import numpy as np
+import torch
+import transformers
+from flax import nnx
+
+from affgrasp_jax.config import preset
+from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, to_hf_config
+from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig
+
+PROMPTS, TEXT_TOKENS, IMAGE_SIDE, GROUP, NEW_TOKENS = 4, 96, 224, 8, 128
+REF_NEW_TOKENS = 128
+REPEATS = 3
+
+
+def prompts(cfg: Qwen2_5_VLConfig) -> dict[str, np.ndarray]:
+    side = IMAGE_SIDE // cfg.vision.patch_size
+    pads = side * side // cfg.vision.spatial_merge_size**2
+    rng = np.random.RandomState(0)
+    rows = []
+    for _ in range(PROMPTS):
+        text = rng.randint(1, 30000, TEXT_TOKENS)
+        rows.append(np.concatenate([text[:8], [cfg.vision_start_token_id], [cfg.image_token_id] * pads, [cfg.vision_end_token_id], text[8:]]))
+    return {
+        "input_ids": np.stack(rows).astype(np.int64),
+        "pixel_values": rng.randn(PROMPTS * side * side, cfg.vision.patch_dim).astype(np.float32),
+        "image_grid_thw": np.asarray([[1, side, side]] * PROMPTS),
+    }
+
+
+def memory_bandwidth() -> float:
+    """Bytes per second of a large numpy copy (read + write), best of several."""
+    src = np.ones(64 << 20, np.float32)  # 256 MiB
+    dst = np.empty_like(src)
+    best = float("inf")
+    for _ in range(5):
+        start = time.perf_counter()
+        np.copyto(dst, src)
+        best = min(best, time.perf_counter() - start)
+    return 2 * src.nbytes / best
+
+
+def matmul_rate(rows: int, dim: int, vocab: int, dtype: str) -> float:
+    """FLOP/s of a jitted (rows, dim) x (dim, vocab) matmul, the LM head of one decode step, best of several."""
+    x, w = jax.numpy.ones((rows, dim), dtype), jax.numpy.ones((dim, vocab), dtype)
+    run = jax.jit(lambda a, b: jax.numpy.dot(a, b, preferred_element_type=jax.numpy.float32))
+    run(x, w).block_until_ready()
+    best = float("inf")
+    for _ in range(10):
+        start = time.perf_counter()
+        run(x, w).block_until_ready()
+        best = min(best, time.perf_counter() - start)
+    return 2 * rows * dim * vocab / best
+
+
+def decode_bytes_per_step(state: nnx.State, cfg: Qwen2_5_VLConfig, rows: int, slots: int) -> tuple[int, int]:
+    """(weights, KV cache) bytes read by one decode step: the text decoder and LM head, the whole cache buffer."""
+    weights = 0
+    for path, var in nnx.to_flat_state(state):
+        if path[0] == "visual" or path[:2] == ("model", "embed_tokens") and not cfg.tie_word_embeddings:
+            continue  # the vision tower is not run, and one embedding row per token is negligible
+        weights += var.get_value().nbytes
+    t = cfg.text
+    cache = 2 * t.num_hidden_layers * rows * slots * t.num_key_value_heads * t.head_dim * np.dtype(cfg.dtype).itemsize
+    return weights, cache
+
+
+def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> dict[str, float]:
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(folder, dtype=dtype)
+    graphdef, state = nnx.split(model)
+    sampler = dataclasses.replace(
+        preset(SamplerConfig, "grpo"), max_new_tokens=NEW_TOKENS, stop_token_ids=(), pad_token_id=0, prompt_buckets=(192,)
+    )
+    engine = RolloutEngine(graphdef, model.config, sampler)
+    prepared = engine.prepare(inputs["input_ids"], None, inputs["image_grid_thw"])
+    pixels = jax.numpy.asarray(inputs["pixel_values"], model.config.dtype)
+    rows, slots = PROMPTS * GROUP, prepared["input_ids"].shape[1] + NEW_TOKENS
+
+    def once(seed: int) -> tuple[float, float]:
+        start = time.perf_counter()
+        logits, cache = jax.block_until_ready(engine.run_prefill((state,), prepared, pixels))
+        middle = time.perf_counter()
+        out = jax.block_until_ready(engine.run_decode((state,), prepared, logits, cache, engine.row_keys(jax.random.key(seed), PROMPTS)))
+        assert int(out["completion_mask"].sum()) == rows * NEW_TOKENS
+        return middle - start, time.perf_counter() - middle
+
+    once(0)  # compilation
+    runs = [once(seed) for seed in range(1, REPEATS + 1)]
+    prefill, decode = statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
+    weights, cache = decode_bytes_per_step(state, model.config, rows, slots)
+    # every decode-step matmul weight is read once per row: 2 FLOPs per weight and row
+    flops = 2 * rows * weights // np.dtype(dtype).itemsize
+    rate = matmul_rate(rows, model.config.text.hidden_size, model.config.text.vocab_size, dtype)
+    return {"prefill_s": prefill, "decode_s": decode, "step_s": decode / (NEW_TOKENS - 1), "weights_bytes": weights,
+            "cache_bytes": cache, "compute_floor_s": flops / rate, "gflop_s": rate / 1e9,
+            "tok_s": rows * NEW_TOKENS / (prefill + decode), "compilations": engine.num_compilations}
+
+
+def time_reference(model, dtype, inputs: dict[str, np.ndarray], new_tokens: int) -> float:
+    """Generated tokens per second of transformers' sampling ``generate`` (one warm-up, then one timed run)."""
+    model = model.to(dtype)
+    args = {
+        "input_ids": torch.tensor(inputs["input_ids"]),
+        "pixel_values": torch.tensor(inputs["pixel_values"]).to(dtype),
+        "image_grid_thw": torch.tensor(inputs["image_grid_thw"]),
+        "mm_token_type_ids": torch.tensor((inputs["input_ids"] == model.config.image_token_id).astype(np.int64)),
+    }
+
+    def call(tokens: int) -> float:
+        torch.manual_seed(0)
+        start = time.perf_counter()
+        with torch.no_grad():
+            out = model.generate(**args, do_sample=True, temperature=1.0, top_k=0, top_p=1.0, num_return_sequences=GROUP,
+                                 min_new_tokens=tokens, max_new_tokens=tokens, pad_token_id=0)
+        assert out.shape == (PROMPTS * GROUP, inputs["input_ids"].shape[1] + tokens)
+        return time.perf_counter() - start
+
+    call(2)  # warm-up
+    return PROMPTS * GROUP * new_tokens / call(new_tokens)
+
+
+def main() -> None:
+    cfg = preset(Qwen2_5_VLConfig, "bench-small")
+    torch.manual_seed(0)
+    reference = transformers.Qwen2_5_VLForConditionalGeneration(transformers.Qwen2_5_VLConfig(**to_hf_config(cfg))).eval()
+    inputs = prompts(cfg)
+    bandwidth = memory_bandwidth()
+    print(f"memory bandwidth (numpy copy): {bandwidth / 1e9:.1f} GB/s", file=sys.stderr)
+    figures: dict[str, object] = {"bench": "rollout", "bandwidth_gb_s": round(bandwidth / 1e9, 2)}
+    with tempfile.TemporaryDirectory() as folder:
+        reference.save_pretrained(folder)
+        for name, ours_dtype, torch_dtype in (("f32", "float32", torch.float32), ("bf16", "bfloat16", torch.bfloat16)):
+            ours = time_ours(folder, ours_dtype, inputs)
+            ref_tok_s = time_reference(reference, torch_dtype, inputs, REF_NEW_TOKENS)
+            floor = (ours["weights_bytes"] + ours["cache_bytes"]) / bandwidth
+            print(
+                f"{name}: ours {ours['tok_s']:.0f} tok/s (prefill {ours['prefill_s'] * 1e3:.0f} ms, decode {ours['decode_s']:.2f} s,"
+                f" step {ours['step_s'] * 1e3:.1f} ms vs memory floor {floor * 1e3:.1f} ms for"
+                f" {ours['weights_bytes'] / 1e6:.0f} MB weights + {ours['cache_bytes'] / 1e6:.0f} MB KV cache,"
+                f" compute floor {ours['compute_floor_s'] * 1e3:.1f} ms at {ours['gflop_s']:.0f} GFLOP/s),"
+                f" transformers {ref_tok_s:.0f} tok/s over {REF_NEW_TOKENS} new tokens, ratio {ours['tok_s'] / ref_tok_s:.2f}",
+                file=sys.stderr,
+            )
+            figures.update({
+                f"ours_{name}_tok_s": round(ours["tok_s"], 1), f"ref_{name}_tok_s": round(ref_tok_s, 1),
+                f"ratio_{name}": round(ours["tok_s"] / ref_tok_s, 2), f"ref_{name}_new_tokens": REF_NEW_TOKENS,
+                f"prefill_{name}_s": round(ours["prefill_s"], 4), f"decode_{name}_s": round(ours["decode_s"], 4),
+                f"step_{name}_ms": round(ours["step_s"] * 1e3, 2), f"floor_{name}_ms": round(floor * 1e3, 2),
+                f"compute_floor_{name}_ms": round(ours["compute_floor_s"] * 1e3, 2), f"matmul_{name}_gflop_s": round(ours["gflop_s"], 1),
+                f"weights_{name}_mb": round(ours["weights_bytes"] / 1e6, 1), f"kv_cache_{name}_mb": round(ours["cache_bytes"] / 1e6, 1),
+                f"compilations_{name}": ours["compilations"],
+            })
+    figures.update(rows=PROMPTS * GROUP, new_tokens=NEW_TOKENS, torch_threads=torch.get_num_threads(), jax=jax.__version__,
+                   torch=torch.__version__, transformers=transformers.__version__)
+    print(json.dumps(figures))
+
+
+if __name__ == "__main__":
+    main()
