@@ -1,0 +1,152 @@
+"""Hiera image encoder (transformers' ``Sam2HieraDetModel``), channels-last.
+
+Stages of multi-scale blocks: windowed or global attention, and at the first block of each
+pooling stage the queries are max-pooled (stride 2), halving the map and doubling the width.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from .config import HieraConfig
+from .layers import FeedForward, attention, bicubic_matrix, conv, gelu, layer_norm, linear, max_pool
+
+
+def window_partition(x: jax.Array, window: int) -> tuple[jax.Array, tuple[int, int]]:
+    """``(b, h, w, c)`` -> ``(b * windows, window, window, c)``, zero-padding the bottom/right."""
+    b, h, w, c = x.shape
+    ph, pw = (-h) % window, (-w) % window
+    x = jnp.pad(x, ((0, 0), (0, ph), (0, pw), (0, 0)))
+    hp, wp = h + ph, w + pw
+    x = x.reshape(b, hp // window, window, wp // window, window, c).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(-1, window, window, c), (hp, wp)
+
+
+def window_unpartition(windows: jax.Array, window: int, padded: tuple[int, int],
+                       size: tuple[int, int]) -> jax.Array:
+    """Inverse of ``window_partition``: reassemble the map and crop the padding."""
+    hp, wp = padded
+    nh, nw = hp // window, wp // window
+    b = windows.shape[0] // (nh * nw)
+    x = windows.reshape(b, nh, nw, window, window, -1).transpose(0, 1, 3, 2, 4, 5)
+    return x.reshape(b, hp, wp, -1)[:, : size[0], : size[1]]
+
+
+class MultiScaleAttention(nnx.Module):
+    """Attention with a fused ``qkv`` projection and optional query pooling."""
+
+    def __init__(self, rngs: nnx.Rngs, dim: int, dim_out: int, num_heads: int, query_stride: int | None):
+        self.qkv = linear(rngs, dim, 3 * dim_out)
+        self.proj = linear(rngs, dim_out, dim_out)
+        self.num_heads = num_heads
+        self.query_stride = query_stride
+        self.scale = (dim_out // num_heads) ** -0.5
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        n, h, w, _ = x.shape
+        qkv = self.qkv(x).reshape(n, h * w, 3, self.num_heads, -1)
+        query, key, value = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        if self.query_stride:
+            query = max_pool(query.reshape(n, h, w, -1), self.query_stride)
+            h, w = query.shape[1:3]
+            query = query.reshape(n, h * w, self.num_heads, -1)
+        out = attention(query, key, value, self.scale)
+        return self.proj(out.reshape(n, h, w, -1))
+
+
+class MultiScaleBlock(nnx.Module):
+    """One Hiera block: (windowed) attention with a residual, then an MLP with a residual."""
+
+    def __init__(self, rngs: nnx.Rngs, cfg: HieraConfig, stage: int, index_in_stage: int, block: int):
+        first_of_stage = stage > 0 and index_in_stage == 0
+        self.dim = cfg.embed_dim_per_stage[stage - 1] if first_of_stage else cfg.embed_dim_per_stage[stage]
+        self.dim_out = cfg.embed_dim_per_stage[stage]
+        window = cfg.window_size_per_stage[stage - 1] if first_of_stage else cfg.window_size_per_stage[stage]
+        self.window_size = 0 if block in cfg.global_attention_blocks else window
+        self.query_stride = (
+            cfg.query_stride if first_of_stage and stage <= cfg.num_query_pool_stages else None
+        )
+        self.layer_norm1 = layer_norm(rngs, self.dim, cfg.layer_norm_eps)
+        self.attn = MultiScaleAttention(rngs, self.dim, self.dim_out, cfg.num_attention_heads_per_stage[stage],
+                                        self.query_stride)
+        self.layer_norm2 = layer_norm(rngs, self.dim_out, cfg.layer_norm_eps)
+        self.mlp = FeedForward(rngs, self.dim_out, int(self.dim_out * cfg.mlp_ratio), self.dim_out, 2,
+                               activation=gelu)
+        if self.dim != self.dim_out:
+            self.proj = linear(rngs, self.dim, self.dim_out)
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        residual = x
+        x = self.layer_norm1(x)
+        if self.dim != self.dim_out:
+            residual = self.proj(x)
+            if self.query_stride:
+                residual = max_pool(residual, self.query_stride)
+        window = self.window_size
+        if window:
+            size = x.shape[1:3]
+            x, padded = window_partition(x, window)
+        x = self.attn(x)
+        if window:
+            if self.query_stride:
+                # The pooled windows tile the pooled map (padded to a multiple of the new window).
+                window //= self.query_stride
+                size = residual.shape[1:3]
+                padded = (size[0] + (-size[0]) % window, size[1] + (-size[1]) % window)
+            x = window_unpartition(x, window, padded, size)
+        x = residual + x
+        return x + self.mlp(self.layer_norm2(x))
+
+
+class PatchEmbeddings(nnx.Module):
+    """The strided stem convolution (``projection``), NCHW pixels in, NHWC features out."""
+
+    def __init__(self, rngs: nnx.Rngs, cfg: HieraConfig):
+        self.projection = conv(rngs, cfg.num_channels, cfg.hidden_size, cfg.patch_kernel_size,
+                               cfg.patch_stride, cfg.patch_padding)
+
+    def __call__(self, pixel_values: jax.Array) -> jax.Array:
+        x = jnp.transpose(pixel_values, (0, 2, 3, 1)).astype(self.projection.kernel.dtype)
+        return self.projection(x)
+
+
+class HieraBackbone(nnx.Module):
+    """Patch embedding + position embeddings + blocks; returns the output of every stage."""
+
+    def __init__(self, rngs: nnx.Rngs, cfg: HieraConfig):
+        self.patch_embed = PatchEmbeddings(rngs, cfg)
+        bh, bw = cfg.window_positional_embedding_background_size
+        window = cfg.window_size_per_stage[0]
+        self.pos_embed = nnx.Param(jnp.zeros((1, cfg.hidden_size, bh, bw)))
+        self.pos_embed_window = nnx.Param(jnp.zeros((1, cfg.hidden_size, window, window)))
+        self.stage_ends = tuple(int(e) for e in np.cumsum(cfg.blocks_per_stage) - 1)
+        blocks, block = [], 0
+        for stage, count in enumerate(cfg.blocks_per_stage):
+            for index in range(count):
+                blocks.append(MultiScaleBlock(rngs, cfg, stage, index, block))
+                block += 1
+        self.blocks = nnx.List(blocks)
+
+    def position_embedding(self, h: int, w: int) -> jax.Array:
+        """Background embedding resized bicubically to ``(h, w)`` plus the tiled window embedding."""
+        background = self.pos_embed[...][0]  # (c, bh, bw)
+        dtype = background.dtype
+        rows = jnp.asarray(bicubic_matrix(background.shape[1], h), dtype)
+        cols = jnp.asarray(bicubic_matrix(background.shape[2], w), dtype)
+        pos = jnp.einsum("yh,chw,xw->yxc", rows, background, cols)
+        window = jnp.transpose(self.pos_embed_window[...][0], (1, 2, 0))
+        reps = (h // window.shape[0], w // window.shape[1], 1)
+        return pos + jnp.tile(window, reps)
+
+    def __call__(self, pixel_values: jax.Array) -> list[jax.Array]:
+        x = self.patch_embed(pixel_values)
+        x = x + self.position_embedding(x.shape[1], x.shape[2])[None]
+        stages = []
+        for i, block in enumerate(self.blocks):
+            x = block(x)
+            if i in self.stage_ends:
+                stages.append(x)
+        return stages

@@ -1,0 +1,131 @@
+"""Building blocks shared by the SAM 2 encoder and decoder.
+
+Modules keep transformers' attribute names so that a parameter's path here is its tensor name in
+a Hugging Face checkpoint (see ``params.py``). Layers Flax already has (``nnx.Linear``,
+``nnx.LayerNorm``, ``nnx.Conv``) are used as they are; the few PyTorch layers without a Flax twin
+(``nn.Embedding``, ``nn.ConvTranspose2d`` with kernel = stride, raw tensors) store a ``weight`` in
+PyTorch's own layout.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from typing import Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+
+class Buffer(nnx.Variable):
+    """A fixed tensor of the checkpoint (PyTorch buffer): loaded and saved, never trained."""
+
+
+def linear(rngs: nnx.Rngs, in_features: int, out_features: int) -> nnx.Linear:
+    """``nnx.Linear`` with bias; its kernel is ``(in, out)``, the transpose of PyTorch's weight."""
+    return nnx.Linear(in_features, out_features, rngs=rngs)
+
+
+def layer_norm(rngs: nnx.Rngs, features: int, eps: float) -> nnx.LayerNorm:
+    """LayerNorm with the two-pass variance PyTorch uses (the one-pass form loses precision)."""
+    return nnx.LayerNorm(features, epsilon=eps, use_fast_variance=False, rngs=rngs)
+
+
+def gelu(x: jax.Array) -> jax.Array:
+    """The exact (erf) GELU of ``nn.GELU()`` and transformers' ``"gelu"``."""
+    return jax.nn.gelu(x, approximate=False)
+
+
+class Embedding(nnx.Module):
+    """Rows of ``weight`` ``(num, features)``, as ``nn.Embedding``."""
+
+    def __init__(self, num: int, features: int, rngs: nnx.Rngs):
+        self.weight = nnx.Param(jax.random.normal(rngs.params(), (num, features)))
+
+
+class ConvTranspose2x2(nnx.Module):
+    """``nn.ConvTranspose2d(kernel_size=2, stride=2)``: each input pixel paints a 2 x 2 block.
+
+    ``weight`` keeps PyTorch's ``(in, out, 2, 2)`` layout; inputs and outputs are NHWC.
+    """
+
+    def __init__(self, in_features: int, out_features: int, rngs: nnx.Rngs):
+        bound = 1.0 / math.sqrt(out_features * 4)
+        self.weight = nnx.Param(
+            jax.random.uniform(rngs.params(), (in_features, out_features, 2, 2), minval=-bound, maxval=bound)
+        )
+        self.bias = nnx.Param(jnp.zeros((out_features,)))
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        b, h, w, _ = x.shape
+        # Non-overlapping kernel: a per-pixel matmul, then the 2 x 2 blocks are interleaved.
+        y = jnp.einsum("bhwi,ioyx->bhywxo", x, self.weight[...])
+        return y.reshape(b, 2 * h, 2 * w, -1) + self.bias[...]
+
+
+class FeedForward(nnx.Module):
+    """transformers' ``Sam2FeedForward``: ``proj_in``, ``num_layers - 2`` hidden ``layers``, ``proj_out``."""
+
+    def __init__(self, rngs: nnx.Rngs, input_dim: int, hidden_dim: int, output_dim: int, num_layers: int,
+                 activation: Callable[[jax.Array], jax.Array] = jax.nn.relu, sigmoid_output: bool = False):
+        self.proj_in = linear(rngs, input_dim, hidden_dim)
+        self.layers = nnx.List([linear(rngs, hidden_dim, hidden_dim) for _ in range(num_layers - 2)])
+        self.proj_out = linear(rngs, hidden_dim, output_dim)
+        self.activation = activation
+        self.sigmoid_output = sigmoid_output
+
+    def __call__(self, x: jax.Array) -> jax.Array:
+        x = self.activation(self.proj_in(x))
+        for layer in self.layers:
+            x = self.activation(layer(x))
+        x = self.proj_out(x)
+        return jax.nn.sigmoid(x) if self.sigmoid_output else x
+
+
+def attention(query: jax.Array, key: jax.Array, value: jax.Array, scale: float) -> jax.Array:
+    """Softmax attention over ``(batch, tokens, heads, head_dim)`` inputs, softmax in float32."""
+    logits = jnp.einsum("bqhd,bkhd->bhqk", query * jnp.asarray(scale, query.dtype), key)
+    weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(value.dtype)
+    return jnp.einsum("bhqk,bkhd->bqhd", weights, value)
+
+
+def max_pool(x: jax.Array, stride: int) -> jax.Array:
+    """``max_pool2d(kernel=stride, stride=stride)`` on NHWC, dropping a ragged edge (floor mode)."""
+    b, h, w, c = x.shape
+    h2, w2 = h // stride, w // stride
+    x = x[:, : h2 * stride, : w2 * stride]
+    return x.reshape(b, h2, stride, w2, stride, c).max(axis=(2, 4))
+
+
+@functools.lru_cache(maxsize=None)
+def bicubic_matrix(in_size: int, out_size: int) -> np.ndarray:
+    """``(out_size, in_size)`` weights of PyTorch's bicubic resize (``align_corners=False``).
+
+    PyTorch's kernel: Keys cubic with A = -0.75, source ``(i + 0.5) * in / out - 0.5`` with no
+    clamping, taps clamped to the border, no antialiasing.
+    """
+    a = -0.75
+    matrix = np.zeros((out_size, in_size), np.float64)
+    scale = in_size / out_size
+    for i in range(out_size):
+        src = (i + 0.5) * scale - 0.5
+        base = math.floor(src)
+        t = src - base
+        taps = (
+            ((a * (t + 1) - 5 * a) * (t + 1) + 8 * a) * (t + 1) - 4 * a,
+            ((a + 2) * t - (a + 3)) * t * t + 1,
+            ((a + 2) * (1 - t) - (a + 3)) * (1 - t) * (1 - t) + 1,
+            ((a * (2 - t) - 5 * a) * (2 - t) + 8 * a) * (2 - t) - 4 * a,
+        )
+        for k, weight in enumerate(taps):
+            matrix[i, min(max(base - 1 + k, 0), in_size - 1)] += weight
+    return matrix.astype(np.float32)
+
+
+def conv(rngs: nnx.Rngs, in_features: int, out_features: int, kernel: int, stride: int = 1,
+         padding: int = 0) -> nnx.Conv:
+    """An NHWC ``nnx.Conv`` with PyTorch's symmetric integer padding."""
+    return nnx.Conv(in_features, out_features, (kernel, kernel), strides=(stride, stride),
+                    padding=((padding, padding), (padding, padding)), rngs=rngs)

@@ -1,0 +1,113 @@
+"""Box + point prompting for the pipeline: the best mask per object, batched and jitted.
+
+As the peers do, each object is prompted with its box and (optionally) one positive point,
+multimask output on, and the mask with the highest predicted IoU is kept; the masks of all
+objects of a sample can be OR-ed into one. Image embeddings are computed once per image batch and
+shared by all its objects. Shapes are static: the object count is padded to a bucket so a run
+compiles once per (batch size, bucket).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import nnx
+
+from .modeling import Sam2Model
+from .processing import Sam2Processor
+
+
+@dataclasses.dataclass(frozen=True)
+class Prediction:
+    """One image's result: ``masks`` ``(objects, H, W)`` bool, their ``scores`` (predicted IoU)
+    and ``union`` ``(H, W)``, the OR of the masks (``None`` unless asked for)."""
+
+    masks: np.ndarray
+    scores: np.ndarray
+    union: np.ndarray | None
+
+
+def object_bucket(count: int, minimum: int = 1) -> int:
+    """Smallest power of two >= ``count`` (and >= ``minimum``): the padded object count."""
+    bucket = max(minimum, 1)
+    while bucket < count:
+        bucket *= 2
+    return bucket
+
+
+def best_masks(model: Sam2Model, image_embeddings: tuple[jax.Array, ...], input_boxes: jax.Array,
+               input_points: jax.Array | None, input_labels: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+    """Low-resolution logits ``(b, p, h, w)`` and IoU scores ``(b, p)`` of each object's best mask."""
+    out = model(image_embeddings=image_embeddings, input_boxes=input_boxes, input_points=input_points,
+                input_labels=input_labels, multimask_output=True)
+    best = jnp.argmax(out.iou_scores, axis=-1)
+    masks = jnp.take_along_axis(out.pred_masks, best[:, :, None, None, None], axis=2)[:, :, 0]
+    scores = jnp.take_along_axis(out.iou_scores, best[:, :, None], axis=2)[:, :, 0]
+    return masks, scores
+
+
+class Sam2Predictor:
+    """Images + per-object boxes (and points) in original pixels -> best masks at original size."""
+
+    def __init__(self, model: Sam2Model, *, min_objects: int = 1, mask_threshold: float = 0.0):
+        self.graphdef, self.state = nnx.split(model)
+        self.processor = Sam2Processor(model.config.vision.backbone.image_size)
+        self.min_objects = min_objects
+        self.mask_threshold = mask_threshold
+        graphdef = self.graphdef
+
+        def embed(state: nnx.State, pixel_values: jax.Array) -> tuple[jax.Array, ...]:
+            return nnx.merge(graphdef, state).get_image_embeddings(pixel_values)
+
+        def decode(state: nnx.State, embeddings: tuple[jax.Array, ...], boxes: jax.Array,
+                   points: jax.Array | None, labels: jax.Array | None) -> tuple[jax.Array, jax.Array]:
+            return best_masks(nnx.merge(graphdef, state), embeddings, boxes, points, labels)
+
+        self._embed = jax.jit(embed)
+        self._decode = jax.jit(decode)
+
+    def update(self, model: Sam2Model) -> None:
+        """Uses ``model``'s current weights (same structure) from now on, without recompiling."""
+        self.state = nnx.state(model)
+
+    def predict(self, images: Sequence[np.ndarray], boxes: Sequence[np.ndarray],
+                points: Sequence[np.ndarray] | None = None, *, union: bool = False) -> list[Prediction]:
+        """``images[i]`` ``(H, W, 3)`` uint8; ``boxes[i]`` ``(k_i, 4)`` ``x1, y1, x2, y2``;
+        ``points[i]`` ``(k_i, 2)`` ``x, y`` positive clicks (or no points at all)."""
+        if len(boxes) != len(images) or (points is not None and len(points) != len(images)):
+            raise ValueError(f"{len(images)} images need as many box (and point) arrays, got {len(boxes)}"
+                             + ("" if points is None else f" and {len(points)}"))
+        pixel_values, sizes = self.processor.preprocess(images)
+        counts = []
+        for i, image_boxes in enumerate(boxes):
+            image_boxes = np.asarray(image_boxes)
+            if image_boxes.ndim != 2 or image_boxes.shape[1] != 4:
+                raise ValueError(f"boxes[{i}] must be (objects, 4), got shape {image_boxes.shape}")
+            if points is not None and np.asarray(points[i]).shape != (len(image_boxes), 2):
+                raise ValueError(f"points[{i}] must be ({len(image_boxes)}, 2), got {np.asarray(points[i]).shape}")
+            counts.append(len(image_boxes))
+        bucket = object_bucket(max(counts, default=1), self.min_objects)
+        batch_boxes = np.zeros((len(images), bucket, 4), np.float32)
+        batch_points = np.zeros((len(images), bucket, 1, 2), np.float32)
+        for i, size in enumerate(sizes):
+            # Padding objects get a whole-image box; their masks are dropped below.
+            batch_boxes[i] = [0, 0, self.processor.image_size - 1, self.processor.image_size - 1]
+            if counts[i]:
+                batch_boxes[i, : counts[i]] = self.processor.rescale_boxes(boxes[i], size)
+                if points is not None:
+                    batch_points[i, : counts[i], 0] = self.processor.rescale_points(points[i], size)
+        labels = jnp.ones((len(images), bucket, 1), jnp.int32) if points is not None else None
+        embeddings = self._embed(self.state, jnp.asarray(pixel_values))
+        logits, scores = self._decode(self.state, embeddings, jnp.asarray(batch_boxes),
+                                      None if points is None else jnp.asarray(batch_points), labels)
+        logits, scores = np.asarray(logits), np.asarray(scores)
+        results = []
+        for i, size in enumerate(sizes):
+            masks = self.processor.upscale_masks(logits[i, : counts[i]], size) > self.mask_threshold
+            combined = masks.any(axis=0) if union else None
+            results.append(Prediction(masks=masks, scores=scores[i, : counts[i]], union=combined))
+        return results
