@@ -22,22 +22,9 @@ from flax import nnx
 
 from affgrasp_jax.config import preset
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs, to_hf_config
+from benchlib import qwen_image_prompts
 
 ROWS, TEXT_TOKENS, IMAGE_SIDE, REPEATS = 4, 96, 224, 5
-
-
-def batch(cfg: Qwen2_5_VLConfig) -> dict[str, np.ndarray]:
-    side = IMAGE_SIDE // cfg.vision.patch_size
-    grids = np.asarray([[1, side, side]] * ROWS)
-    pads = side * side // cfg.vision.spatial_merge_size**2
-    rng = np.random.RandomState(0)
-    rows = []
-    for _ in range(ROWS):
-        text = rng.randint(0, 30000, TEXT_TOKENS)
-        rows.append(np.concatenate([text[:8], [cfg.vision_start_token_id], [cfg.image_token_id] * pads, [cfg.vision_end_token_id], text[8:]]))
-    ids = np.stack(rows).astype(np.int64)
-    pixels = rng.randn(ROWS * side * side, cfg.vision.patch_dim).astype(np.float32)
-    return {"input_ids": ids, "pixel_values": pixels, "image_grid_thw": grids}
 
 
 def median_time(fn) -> float:
@@ -87,7 +74,7 @@ def main() -> None:
     cfg = preset(Qwen2_5_VLConfig, "bench-small")
     torch.manual_seed(0)
     reference = transformers.Qwen2_5_VLForConditionalGeneration(transformers.Qwen2_5_VLConfig(**to_hf_config(cfg))).eval()
-    inputs = batch(cfg)
+    inputs = qwen_image_prompts(cfg, ROWS, TEXT_TOKENS, IMAGE_SIDE)
     figures = {"bench": "forward"}
     with tempfile.TemporaryDirectory() as folder:
         reference.save_pretrained(folder)

@@ -13,12 +13,10 @@ Prints, as its last line, one JSON object with the figures.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import platform
 import statistics
 import time
-from pathlib import Path
 
 import numpy as np
 
@@ -27,21 +25,13 @@ from affgrasp_jax.grasp.cloud import estimate_normals, voxel_downsample
 from affgrasp_jax.grasp.filtering import Gripper, closing_iou, collides, gripper_counts, is_empty
 from affgrasp_jax.grasp.nms import nms_indices
 from affgrasp_jax.grasp.sampler import sample_grasps
+from benchlib import load_test_module
 
 CANDIDATES = 10_000
 POINTS = 200_000
 REF_SUBSET = 300  # candidates the loop reference runs on
 REF_NMS_SUBSET = 1_000
 CFG = GraspConfig()
-
-
-def _test_module(name: str):
-    """``tests/grasp/<name>.py``: the loop reference and the scenes are shared with the tests."""
-    path = Path(__file__).resolve().parents[1] / "tests" / "grasp" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(f"grasp_{name}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
 
 
 def ours(points: np.ndarray, target: np.ndarray, grasps: GraspGroup) -> dict:
@@ -101,7 +91,7 @@ def main() -> None:
     import jax
 
     rng = np.random.default_rng(0)
-    reference, scenes = _test_module("reference"), _test_module("scenes")
+    reference, scenes = load_test_module("tests/grasp/reference.py"), load_test_module("tests/grasp/scenes.py")
     points, target = scenes.cluttered_table(rng, POINTS)
     grid = voxel_downsample(points, CFG.voxel_size)
     normals = estimate_normals(grid.points, CFG.normal_radius, np.array([0.0, -0.6, 0.8]))

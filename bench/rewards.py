@@ -15,43 +15,21 @@ Prints, as its last line, one JSON object with the figures.
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import os
-import platform
-import sys
 import time
-from pathlib import Path
 
 import jax
 import numpy as np
 
 from affgrasp_jax.rl.parsing import encode_targets, parse_responses
 from affgrasp_jax.rl.rewards import RewardConfig, score, score_parsed
+from benchlib import cpu_model, load_test_module
 
 N = 4096
 REPEATS = 5
 SENTENCES = (11, 15)  # about 20 tokens each: ~300 tokens of reasoning
 CFG = RewardConfig.preset("visionreasoner")
-
-
-def _load(name: str):
-    path = Path(__file__).resolve().parents[1] / "tests" / "rl" / f"{name}.py"
-    spec = importlib.util.spec_from_file_location(name, path)
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-def _cpu_model() -> str:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                return line.split(":", 1)[1].strip()
-    except OSError:
-        pass
-    return platform.processor() or platform.machine()
 
 
 def _best(fn, repeats: int = REPEATS) -> tuple[float, float, object]:
@@ -67,8 +45,8 @@ def _best(fn, repeats: int = REPEATS) -> tuple[float, float, object]:
 
 
 def main() -> None:
-    reference = _load("reference_rewards")
-    synthetic = _load("synthetic_responses")
+    reference = load_test_module("tests/rl/reference_rewards.py")
+    synthetic = load_test_module("tests/rl/synthetic_responses.py")
     responses, targets, sizes, _ = synthetic.make_batch(N, seed=0, sentences=SENTENCES)
     chars = np.mean([len(r) for r in responses])
 
@@ -94,7 +72,7 @@ def main() -> None:
     for name, expected in ref.items():
         agree &= np.isclose(ours[name], expected, atol=1e-5)
     print(f"{N} responses, {chars:.0f} characters on average; jax {jax.__version__} on "
-          f"{jax.devices()[0].platform}, {_cpu_model()}, {os.cpu_count()} cores")
+          f"{jax.devices()[0].platform}, {cpu_model()}, {os.cpu_count()} cores")
     print(f"ours  {ours_s:.3f} s  = parse + targets {parse_s:.3f} s + padding and jitted core "
           f"{core_s:.3f} s; first call {first_s:.3f} s")
     print(f"ref   {ref_s:.3f} s   ratio {ref_s / ours_s:.2f}x   agreement {agree.mean():.4f}")

@@ -28,25 +28,11 @@ from flax import nnx
 from affgrasp_jax.config import preset
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, to_hf_config
 from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig
+from benchlib import qwen_image_prompts
 
 PROMPTS, TEXT_TOKENS, IMAGE_SIDE, GROUP, NEW_TOKENS = 4, 96, 224, 8, 128
 REF_NEW_TOKENS = 128
 REPEATS = 3
-
-
-def prompts(cfg: Qwen2_5_VLConfig) -> dict[str, np.ndarray]:
-    side = IMAGE_SIDE // cfg.vision.patch_size
-    pads = side * side // cfg.vision.spatial_merge_size**2
-    rng = np.random.RandomState(0)
-    rows = []
-    for _ in range(PROMPTS):
-        text = rng.randint(1, 30000, TEXT_TOKENS)
-        rows.append(np.concatenate([text[:8], [cfg.vision_start_token_id], [cfg.image_token_id] * pads, [cfg.vision_end_token_id], text[8:]]))
-    return {
-        "input_ids": np.stack(rows).astype(np.int64),
-        "pixel_values": rng.randn(PROMPTS * side * side, cfg.vision.patch_dim).astype(np.float32),
-        "image_grid_thw": np.asarray([[1, side, side]] * PROMPTS),
-    }
 
 
 def memory_bandwidth() -> float:
@@ -144,7 +130,7 @@ def main() -> None:
     cfg = preset(Qwen2_5_VLConfig, "bench-small")
     torch.manual_seed(0)
     reference = transformers.Qwen2_5_VLForConditionalGeneration(transformers.Qwen2_5_VLConfig(**to_hf_config(cfg))).eval()
-    inputs = prompts(cfg)
+    inputs = qwen_image_prompts(cfg, PROMPTS, TEXT_TOKENS, IMAGE_SIDE)
     bandwidth = memory_bandwidth()
     print(f"memory bandwidth (numpy copy): {bandwidth / 1e9:.1f} GB/s", file=sys.stderr)
     figures: dict[str, object] = {"bench": "rollout", "bandwidth_gb_s": round(bandwidth / 1e9, 2)}

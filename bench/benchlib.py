@@ -1,0 +1,59 @@
+"""Pieces shared by the benchmark scripts: test helpers loaded by path, the machine, Qwen prompts."""
+
+from __future__ import annotations
+
+import importlib.util
+import platform
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def load_test_module(relative: str) -> ModuleType:
+    """A helper module of the test suite (``tests/rl/reference_rewards.py`` ...), loaded by path.
+
+    The straightforward reference implementations live once, beside the tests that check them.
+    """
+    path = ROOT / relative
+    name = "bench_" + path.stem
+    spec = importlib.util.spec_from_file_location(name, path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[name] = module  # dataclasses in the module look themselves up here
+    spec.loader.exec_module(module)
+    return module
+
+
+def cpu_model() -> str:
+    """The processor's model name as the kernel reports it."""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor() or platform.machine()
+
+
+def qwen_image_prompts(cfg, rows: int, text_tokens: int, image_side: int, seed: int = 0) -> dict[str, np.ndarray]:
+    """``rows`` prompts of one ``image_side``-pixel square image and ``text_tokens`` random tokens.
+
+    The image block (vision start, image pads, vision end) follows the first 8 text tokens;
+    ``pixel_values`` are random patches of the matching grid.
+    """
+    side = image_side // cfg.vision.patch_size
+    pads = side * side // cfg.vision.spatial_merge_size**2
+    rng = np.random.RandomState(seed)
+    ids = []
+    for _ in range(rows):
+        text = rng.randint(1, 30000, text_tokens)
+        ids.append(np.concatenate([text[:8], [cfg.vision_start_token_id], [cfg.image_token_id] * pads,
+                                   [cfg.vision_end_token_id], text[8:]]))
+    return {
+        "input_ids": np.stack(ids).astype(np.int64),
+        "pixel_values": rng.randn(rows * side * side, cfg.vision.patch_dim).astype(np.float32),
+        "image_grid_thw": np.asarray([[1, side, side]] * rows),
+    }
