@@ -240,6 +240,7 @@ def cmd_grasp(args: argparse.Namespace) -> int:
 
     cfg = _resolve(args, GraspConfig, {"depth_scale": args.depth_scale})
     out = Path(args.out)
+    _check_target_flags(args)
     if args.depth is None:
         given = [flag for flag, value in (("--rgb", args.rgb), ("--intrinsics", args.intrinsics),
                                           ("--extrinsics", args.extrinsics), ("--mask", args.mask)) if value]
@@ -248,14 +249,18 @@ def cmd_grasp(args: argparse.Namespace) -> int:
         rgb, depth, K, E, mask = _synthetic_grasp_scene(args.scene_class, args.scene_seed, out)
         cfg = C.from_dict(type(cfg), {"depth_scale": 1.0}, base=cfg)  # the scene's depth is in metres
     else:
-        if args.intrinsics is None or args.mask is None:
-            raise C.ConfigError("--depth needs --intrinsics K and --mask PNG (the target part's mask)")
+        if args.intrinsics is None or (args.mask is None and args.instruction is None):
+            raise C.ConfigError("--depth needs --intrinsics K and --mask PNG (the target part's mask) or --instruction TEXT")
+        if args.instruction is not None and args.rgb is None:
+            raise C.ConfigError("--instruction segments the colour image: pass --rgb with --depth")
         depth = read_depth(args.depth)
         K = read_matrix(args.intrinsics, (3, 3))
         E = read_matrix(args.extrinsics, (4, 4)) if args.extrinsics else np.eye(4)
-        mask = _read_grasp_mask(args.mask)
+        mask = None if args.mask is None else _read_grasp_mask(args.mask)
         rgb = _read_grasp_rgb(args.rgb, depth)
     _start(cfg, out)
+    if args.instruction is not None:
+        mask = _segment_target(args, rgb, out)
     candidates = None
     if args.candidates:
         candidates = load_candidates(args.candidates, camera_to_world=E if args.candidates_frame == "camera" else None)
@@ -275,6 +280,41 @@ def cmd_grasp(args: argparse.Namespace) -> int:
               f"centre {np.round(best['translation'], 3).tolist()} m")
     print(f"wrote {out / 'grasp.json'} and {view}")
     return 0
+
+
+def _check_target_flags(args: argparse.Namespace) -> None:
+    """The target comes from exactly one of --mask and --instruction (with its two checkpoints)."""
+    if args.instruction is not None and args.mask is not None:
+        raise C.ConfigError("--mask and --instruction are alternatives: pass one of them")
+    if args.instruction is not None and (args.model is None or args.sam is None):
+        raise C.ConfigError("--instruction needs --model QWEN_DIR (Qwen2.5-VL checkpoint) and --sam SAM2_DIR (SAM 2 checkpoint)")
+    if args.instruction is None and (args.model is not None or args.sam is not None):
+        raise C.ConfigError("--model and --sam are used only with --instruction TEXT")
+    if args.instruction is not None and not args.instruction.strip():
+        raise C.ConfigError("--instruction is empty")
+
+
+def _segmenter(args: argparse.Namespace):
+    """The reasoning segmenter of --model and --sam, configured by --segment-preset."""
+    from affgrasp_jax.eval.segment import Segmenter, SegmentConfig
+
+    cfg = C.preset(SegmentConfig, args.segment_preset)
+    print(f"segmenter: Qwen2.5-VL {args.model}, SAM 2 {args.sam}, preset {args.segment_preset}")
+    return Segmenter.from_pretrained(args.model, args.sam, cfg)
+
+
+def _segment_target(args: argparse.Namespace, rgb: np.ndarray, out: Path) -> np.ndarray:
+    """The target mask of --instruction on ``rgb``; writes segment.json and segment_mask.png."""
+    from affgrasp_jax.eval.segment import write_result
+
+    result = _segmenter(args).segment([rgb], [args.instruction])[0]
+    report, mask_png = write_result(result, out, instruction=args.instruction)
+    if result.failed:
+        print(f"segmentation failed: {result.failed}; the mask is empty")
+    else:
+        print(f"segmented {len(result.items)} object(s), {int(result.mask.sum())} pixels")
+    print(f"wrote {report} and {mask_png}")
+    return result.mask
 
 
 def _synthetic_grasp_scene(object_class: str, seed: int, out: Path) -> tuple[np.ndarray, ...]:
@@ -336,7 +376,10 @@ EXAMPLES = {
   affgrasp grasp                                   # a synthetic scene: grasp the mug's handle
   affgrasp grasp --scene-class pot mode=affordancenet
   affgrasp grasp --rgb rgb.png --depth depth.png --depth-scale 0.001 --intrinsics K.json \\
-                 --extrinsics E.txt --mask handle.png --candidates grasps.npy --candidates-frame camera""",
+                 --extrinsics E.txt --mask handle.png --candidates grasps.npy --candidates-frame camera
+  affgrasp grasp --instruction "I want to pour tea" --model ckpt/qwen --sam ckpt/sam2   # synthetic scene
+  affgrasp grasp --rgb rgb.png --depth depth.png --depth-scale 0.001 --intrinsics K.json \\
+                 --instruction "hand me the knife safely" --model ckpt/qwen --sam ckpt/sam2""",
     "quickstart": """examples:
   affgrasp quickstart
   affgrasp quickstart --preset tiny --out /tmp/quick metrics.convention=visionreasoner""",
@@ -396,6 +439,13 @@ def build_parser() -> argparse.ArgumentParser:
     grasp.add_argument("--intrinsics", help="3 x 3 K (.npy, .json list or {fx, fy, cx, cy}, or text)")
     grasp.add_argument("--extrinsics", help="4 x 4 camera-to-world E (default: identity)")
     grasp.add_argument("--mask", help="PNG mask of the target part (foreground > 0)")
+    grasp.add_argument("--instruction", help="segment the target from this instruction instead of --mask (needs --model, --sam)")
+    grasp.add_argument("--model", help="Qwen2.5-VL checkpoint folder (with tokenizer files) for --instruction")
+    grasp.add_argument("--sam", help="SAM 2 checkpoint folder for --instruction")
+    from affgrasp_jax.eval.segment import SegmentConfig
+
+    grasp.add_argument("--segment-preset", default="paper", choices=C.preset_names(SegmentConfig),
+                       help="segmentation preset for --instruction (default: %(default)s)")
     grasp.add_argument("--candidates", help="grasp candidates: graspnetAPI .npy (N x 17) or Contact-GraspNet .npz")
     grasp.add_argument("--candidates-frame", choices=["camera", "world"], default="camera",
                        help="frame of the imported candidates (default: %(default)s, as grasp networks write them)")

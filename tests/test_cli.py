@@ -150,3 +150,43 @@ def test_grasp_empty_mask_and_bad_flags(tmp_path, capsys):
     assert "--mask PNG" in capsys.readouterr().err
     assert main(["grasp", "--scene-class", "teapot", "--out", str(tmp_path / "x")]) == 2
     assert "unknown scene class 'teapot'" in capsys.readouterr().err
+
+
+@pytest.fixture(scope="module")
+def tiny_segmenter_folders(tmp_path_factory):
+    """(Qwen2.5-VL folder, SAM 2 folder) of tiny random checkpoints, the Qwen one with the real tokenizer."""
+    pytest.importorskip("torch")
+    pytest.importorskip("transformers")
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).parent / "eval"))
+    from tiny_segmenter import write_tiny_qwen, write_tiny_sam
+
+    root = tmp_path_factory.mktemp("segmenter")
+    return write_tiny_qwen(root / "qwen"), write_tiny_sam(root / "sam")
+
+
+def test_grasp_from_an_instruction_with_random_checkpoints(tiny_segmenter_folders, tmp_path, capsys):
+    qwen, sam = map(str, tiny_segmenter_folders)
+    out = tmp_path / "instructed"
+    assert main(["grasp", "--preset", "fast", "--out", str(out), "--instruction", "grasp the mug by its handle",
+                 "--model", qwen, "--sam", sam, "--segment-preset", "smoke"]) == 0
+    # random weights do not answer in the format: an honest empty target, with the reason recorded
+    assert json.loads((out / "grasp.json").read_text())["status"] == "no_target"
+    segment = json.loads((out / "segment.json").read_text())
+    assert segment["instruction"] == "grasp the mug by its handle" and segment["failed"]
+    assert isinstance(segment["response"], str) and segment["items"] == []
+    mask = cv2.imread(str(out / "segment_mask.png"), cv2.IMREAD_GRAYSCALE)
+    assert mask.shape == (480, 640) and not mask.any()
+    assert "segmentation failed" in capsys.readouterr().out
+
+    scene = ["--depth", str(out / "scene_depth.npy"), "--intrinsics", str(out / "scene_K.json"), "--depth-scale", "1"]
+    for argv, message in [
+        (["--instruction", "x", "--model", qwen, "--sam", sam, "--mask", str(out / "scene_mask.png"), *scene], "alternatives"),
+        (["--instruction", "x", "--model", qwen], "--sam SAM2_DIR"),
+        (["--model", qwen, "--sam", sam], "only with --instruction"),
+        (["--instruction", "x", "--model", qwen, "--sam", sam, *scene], "pass --rgb with --depth"),
+        (["--instruction", "x", "--model", str(tmp_path), "--sam", sam], "has no config.json"),
+    ]:
+        assert main(["grasp", "--out", str(tmp_path / "bad"), *argv]) == 2
+        assert message in capsys.readouterr().err
