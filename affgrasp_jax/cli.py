@@ -356,6 +356,30 @@ def _read_grasp_rgb(path: str | None, depth: np.ndarray) -> np.ndarray:
 
 
 # --------------------------------------------------------------------------------------------
+# affgrasp train sam
+
+
+def cmd_train_sam(args: argparse.Namespace) -> int:
+    from affgrasp_jax.train.checkpoint import CheckpointError
+    from affgrasp_jax.train.sam import SamTrainConfig, train_sam
+
+    cfg = _resolve(args, SamTrainConfig, {})
+    out = Path(args.out)
+    _start(cfg, out)
+    try:
+        report = train_sam(cfg, out)
+    except CheckpointError as err:
+        raise C.ConfigError(f"{err}; remove {out / 'checkpoints'} to start afresh") from err
+    _write_json(out / "train_report.json", report)
+    before, after = report["eval"]["before"], report["eval"]["after"]
+    print(f"held-out {cfg.eval_subset} ({before['count']} samples, box + point prompts): "
+          f"gIoU {before['gIoU']:.4f} -> {after['gIoU']:.4f}, cIoU {before['cIoU']:.4f} -> {after['cIoU']:.4f}")
+    pace = "" if report["mean_step_s"] is None else f", {report['mean_step_s'] * 1000:.1f} ms/step"
+    print(f"{report['steps']} steps{pace}; exported {report['model']}; metrics, curves.png and checkpoints in {out}")
+    return 0
+
+
+# --------------------------------------------------------------------------------------------
 # The parser
 
 
@@ -380,6 +404,11 @@ EXAMPLES = {
   affgrasp grasp --instruction "I want to pour tea" --model ckpt/qwen --sam ckpt/sam2   # synthetic scene
   affgrasp grasp --rgb rgb.png --depth depth.png --depth-scale 0.001 --intrinsics K.json \\
                  --instruction "hand me the knife safely" --model ckpt/qwen --sam ckpt/sam2""",
+    "train sam": """examples:
+  affgrasp train sam --preset tiny --out /tmp/sam_tiny          # random tiny SAM 2, synthetic data, seconds
+  affgrasp train sam --out runs/sam model=ckpt/sam2.1-hiera-tiny lora.rank=16 steps=2000
+  affgrasp train sam --out runs/sam model=ckpt/sam2.1-hiera-tiny data_root=/data/ragnet train_subset=graspnet_train eval_subset=graspnet_seen
+  affgrasp train sam --out runs/sam model=ckpt/sam2.1-hiera-tiny   # again: resumes from the newest checkpoint""",
     "quickstart": """examples:
   affgrasp quickstart
   affgrasp quickstart --preset tiny --out /tmp/quick metrics.convention=visionreasoner""",
@@ -456,6 +485,16 @@ def build_parser() -> argparse.ArgumentParser:
 
     _add_config_args(grasp, GraspConfig)
     grasp.set_defaults(run=cmd_grasp)
+
+    train = commands.add_parser("train", help="fine-tune the models (stage 3: SAM 2 LoRA)", formatter_class=fmt)
+    train_commands = train.add_subparsers(dest="train_command", metavar="TRAIN_COMMAND", required=True)
+    sam = train_commands.add_parser("sam", help="SAM 2 LoRA fine-tuning on box + point prompts, exported as a HF folder",
+                                    epilog=EXAMPLES["train sam"], formatter_class=fmt)
+    sam.add_argument("--out", type=Path, required=True, help="run folder: config, metrics, checkpoints, model")
+    from affgrasp_jax.train.sam import SamTrainConfig
+
+    _add_config_args(sam, SamTrainConfig)
+    sam.set_defaults(run=cmd_train_sam)
 
     quick = commands.add_parser("quickstart", help="the embedded default run: synthetic data, prompts, baseline evaluation",
                                 epilog=EXAMPLES["quickstart"], formatter_class=fmt)

@@ -23,7 +23,7 @@ def test_help_lists_every_command(capsys):
         assert command in text
 
 
-@pytest.mark.parametrize("argv", [["data", "synth"], ["data", "inspect"], ["data", "prompts"], ["metrics"], ["quickstart"]])
+@pytest.mark.parametrize("argv", [["data", "synth"], ["data", "inspect"], ["data", "prompts"], ["metrics"], ["quickstart"], ["grasp"], ["train", "sam"]])
 def test_each_command_has_help_with_examples(argv, capsys):
     with pytest.raises(SystemExit) as done:
         main([*argv, "--help"])
@@ -190,3 +190,19 @@ def test_grasp_from_an_instruction_with_random_checkpoints(tiny_segmenter_folder
     ]:
         assert main(["grasp", "--out", str(tmp_path / "bad"), *argv]) == 2
         assert message in capsys.readouterr().err
+
+
+def test_train_sam_tiny_writes_the_run_and_records_held_out_iou(tmp_path, capsys):
+    out = tmp_path / "sam"
+    assert main(["train", "sam", "--preset", "tiny", "--out", str(out), "steps=4", "log_every=2", "checkpoint_every=2"]) == 0
+    text = capsys.readouterr().out
+    assert "held-out synth_val_seen" in text and "gIoU" in text
+    for name in ("config.yaml", "metrics.jsonl", "curves.png", "eval.json", "train_report.json",
+                 "checkpoints/config.yaml", "model/config.json", "model/model.safetensors", "data/synth_train.pkl"):
+        assert (out / name).is_file(), name
+    evals = json.loads((out / "eval.json").read_text())
+    assert evals["subset"] == "synth_val_seen" and {"before", "after"} <= set(evals)
+    assert 0 <= evals["after"]["gIoU"] <= 1 and evals["after"]["count"] == 6
+    assert json.loads((out / "train_report.json").read_text())["eval"] == evals
+    assert C.load_file(out / "config.yaml")["steps"] == 4
+    assert sorted(p.name for p in (out / "checkpoints").iterdir() if p.is_dir()) == ["2", "4"]

@@ -1,0 +1,88 @@
+"""Training checkpoints with orbax: trainable state, optimizer state, data-iterator state and step.
+
+One checkpoint is one orbax step folder holding two items: ``state`` (any pytree of arrays,
+typically the trainable parameters and the optimizer state) and ``data`` (the JSON state of the
+grain iterator). Orbax writes a step into a temporary folder and renames it only once every item
+is complete, so a run killed mid-save leaves the previous checkpoints as they were and the
+half-written one is never listed. The newest ``keep`` checkpoints are kept.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+from typing import Any
+
+import jax
+import orbax.checkpoint as ocp
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint directory that is missing, empty, or holds a step that cannot be read."""
+
+
+class Checkpointer:
+    """Saves and restores the checkpoints of one run under ``directory``.
+
+    With ``create`` False the directory must already exist (restoring a given run), else
+    ``CheckpointError`` says so.
+    """
+
+    def __init__(self, directory: str | Path, *, keep: int = 3, create: bool = True):
+        if keep < 1:
+            raise ValueError(f"keep must be at least 1, got {keep}")
+        self.directory = Path(directory).absolute()
+        if self.directory.exists() and not self.directory.is_dir():
+            raise CheckpointError(f"checkpoint directory {self.directory} is a file, not a directory")
+        if not create and not self.directory.is_dir():
+            raise CheckpointError(f"checkpoint directory {self.directory} does not exist")
+        options = ocp.CheckpointManagerOptions(max_to_keep=keep, create=create,
+                                               enable_async_checkpointing=False)
+        self._manager = ocp.CheckpointManager(self.directory, options=options)
+
+    def steps(self) -> list[int]:
+        """The finished checkpoints' steps, oldest first."""
+        return sorted(self._manager.all_steps())
+
+    def latest_step(self) -> int | None:
+        """The newest finished checkpoint's step, ``None`` when there is none."""
+        return self._manager.latest_step()
+
+    def save(self, step: int, state: Any, data_state: dict[str, Any]) -> None:
+        """Writes checkpoint ``step`` and returns once it is finalized on disk."""
+        self._manager.save(step, args=ocp.args.Composite(state=ocp.args.StandardSave(state),
+                                                         data=ocp.args.JsonSave(data_state)), force=True)
+        self._manager.wait_until_finished()
+
+    def restore(self, like: Any, step: int | None = None) -> tuple[int, Any, dict[str, Any]]:
+        """``(step, state, data_state)`` of checkpoint ``step`` (default: the newest).
+
+        ``like`` is a pytree of the same structure, shapes and dtypes as the saved ``state``
+        (for example the freshly initialised one); the restored arrays take its shardings.
+        """
+        steps = self.steps()
+        if not steps:
+            raise CheckpointError(f"checkpoint directory {self.directory} holds no finished checkpoint")
+        step = steps[-1] if step is None else step
+        if step not in steps:
+            raise CheckpointError(f"no checkpoint of step {step} in {self.directory}; found {steps}")
+        abstract = jax.tree.map(ocp.utils.to_shape_dtype_struct, like)
+        try:
+            restored = self._manager.restore(step, args=ocp.args.Composite(
+                state=ocp.args.StandardRestore(abstract), data=ocp.args.JsonRestore()))
+        except Exception as err:  # orbax raises many kinds (IO, value, tensorstore): name the step
+            raise CheckpointError(
+                f"checkpoint {step} in {self.directory} cannot be restored (corrupt, incomplete or of "
+                f"another model/optimizer): {type(err).__name__}: {err}") from err
+        if restored.data is None:
+            raise CheckpointError(f"checkpoint {step} in {self.directory} has no data-iterator state")
+        return step, restored.state, dict(restored.data)
+
+    def close(self) -> None:
+        """Waits for pending writes and releases the manager."""
+        self._manager.close()
+
+    def __enter__(self) -> "Checkpointer":
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
