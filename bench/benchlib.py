@@ -57,3 +57,15 @@ def qwen_image_prompts(cfg, rows: int, text_tokens: int, image_side: int, seed: 
         "pixel_values": rng.randn(rows * side * side, cfg.vision.patch_dim).astype(np.float32),
         "image_grid_thw": np.asarray([[1, side, side]] * rows),
     }
+
+
+def torch_qwen_inputs(inputs: dict[str, np.ndarray], dtype, image_token_id: int) -> dict:
+    """The same prompts as transformers' Qwen2.5-VL takes them (``pixel_values`` in ``dtype``)."""
+    import torch
+
+    return {
+        "input_ids": torch.tensor(inputs["input_ids"]),
+        "pixel_values": torch.tensor(inputs["pixel_values"]).to(dtype),
+        "image_grid_thw": torch.tensor(inputs["image_grid_thw"]),
+        "mm_token_type_ids": torch.tensor((inputs["input_ids"] == image_token_id).astype(np.int64)),
+    }

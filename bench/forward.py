@@ -22,7 +22,7 @@ from flax import nnx
 
 from affgrasp_jax.config import preset
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs, to_hf_config
-from benchlib import qwen_image_prompts
+from benchlib import qwen_image_prompts, torch_qwen_inputs
 
 ROWS, TEXT_TOKENS, IMAGE_SIDE, REPEATS = 4, 96, 224, 5
 
@@ -55,12 +55,7 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> tuple[f
 
 def time_reference(model, dtype, inputs: dict[str, np.ndarray]) -> tuple[float, np.ndarray]:
     model = model.to(dtype)
-    args = {
-        "input_ids": torch.tensor(inputs["input_ids"]),
-        "pixel_values": torch.tensor(inputs["pixel_values"]).to(dtype),
-        "image_grid_thw": torch.tensor(inputs["image_grid_thw"]),
-        "mm_token_type_ids": torch.tensor((inputs["input_ids"] == model.config.image_token_id).astype(np.int64)),
-    }
+    args = torch_qwen_inputs(inputs, dtype, model.config.image_token_id)
 
     def call():
         with torch.no_grad():

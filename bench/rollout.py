@@ -28,7 +28,7 @@ from flax import nnx
 from affgrasp_jax.config import preset
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, to_hf_config
 from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig
-from benchlib import qwen_image_prompts
+from benchlib import qwen_image_prompts, torch_qwen_inputs
 
 PROMPTS, TEXT_TOKENS, IMAGE_SIDE, GROUP, NEW_TOKENS = 4, 96, 224, 8, 128
 REF_NEW_TOKENS = 128
@@ -106,12 +106,7 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> dict[st
 def time_reference(model, dtype, inputs: dict[str, np.ndarray], new_tokens: int) -> float:
     """Generated tokens per second of transformers' sampling ``generate`` (one warm-up, then one timed run)."""
     model = model.to(dtype)
-    args = {
-        "input_ids": torch.tensor(inputs["input_ids"]),
-        "pixel_values": torch.tensor(inputs["pixel_values"]).to(dtype),
-        "image_grid_thw": torch.tensor(inputs["image_grid_thw"]),
-        "mm_token_type_ids": torch.tensor((inputs["input_ids"] == model.config.image_token_id).astype(np.int64)),
-    }
+    args = torch_qwen_inputs(inputs, dtype, model.config.image_token_id)
 
     def call(tokens: int) -> float:
         torch.manual_seed(0)
