@@ -134,12 +134,17 @@ def test_text_only(untied):
     assert diff <= TOL
 
 
+def one_row_image_diff(torch_model, ours, grids, seed: int) -> float:
+    """Max abs logit difference on one row holding the images of ``grids`` (random pixels of ``seed``)."""
+    ids = np.asarray([image_row(grids)])
+    pixels = random_pixels(grids, seed)
+    return max_diff(ours.logits(ids, pixels=pixels, grids=grids), torch_logits(torch_model, ids, pixels=pixels, grids=grids))
+
+
 def test_one_image(untied):
     torch_model, ours = untied
     grids = [(1, 4, 6)]
-    ids = np.asarray([image_row(grids)])
-    pixels = random_pixels(grids, 1)
-    diff = max_diff(ours.logits(ids, pixels=pixels, grids=grids), torch_logits(torch_model, ids, pixels=pixels, grids=grids))
+    diff = one_row_image_diff(torch_model, ours, grids, seed=1)
     print(f"one image: max abs logit diff {diff:.2e}")
     assert diff <= TOL
 
@@ -147,9 +152,7 @@ def test_one_image(untied):
 def test_two_images_of_different_sizes_in_one_row(untied):
     torch_model, ours = untied
     grids = [(1, 4, 6), (1, 6, 2)]
-    ids = np.asarray([image_row(grids)])
-    pixels = random_pixels(grids, 2)
-    diff = max_diff(ours.logits(ids, pixels=pixels, grids=grids), torch_logits(torch_model, ids, pixels=pixels, grids=grids))
+    diff = one_row_image_diff(torch_model, ours, grids, seed=2)
     print(f"two images in one row: max abs logit diff {diff:.2e}")
     assert diff <= TOL
 
@@ -173,9 +176,7 @@ def test_large_image_several_windows_and_full_attention(untied):
     grids = [(1, 14, 18)]  # 7 x 9 merged tokens: 4 x 5 windows of up to 2 x 2, edge windows partial
     layout = vision_layout(np.asarray(grids), ours.model.config.vision)
     assert layout.windows.valid.shape[0] == 20 and not layout.windows.valid.all()
-    ids = np.asarray([image_row(grids)])
-    pixels = random_pixels(grids, 4)
-    diff = max_diff(ours.logits(ids, pixels=pixels, grids=grids), torch_logits(torch_model, ids, pixels=pixels, grids=grids))
+    diff = one_row_image_diff(torch_model, ours, grids, seed=4)
     print(f"large image, 20 windows: max abs logit diff {diff:.2e}")
     assert diff <= TOL
 
@@ -184,9 +185,7 @@ def test_tied_embeddings(tied):
     torch_model, ours = tied
     assert ours.model.lm_head is None
     grids = [(1, 4, 6)]
-    ids = np.asarray([image_row(grids)])
-    pixels = random_pixels(grids, 5)
-    diff = max_diff(ours.logits(ids, pixels=pixels, grids=grids), torch_logits(torch_model, ids, pixels=pixels, grids=grids))
+    diff = one_row_image_diff(torch_model, ours, grids, seed=5)
     print(f"tied embeddings: max abs logit diff {diff:.2e}")
     assert diff <= TOL
 
