@@ -20,7 +20,7 @@ import numpy as np
 
 from affgrasp_jax import __version__
 from affgrasp_jax import config as C
-from affgrasp_jax.data.sample import DataError
+from affgrasp_jax.errors import CheckpointError, InputError
 
 log = logging.getLogger("affgrasp_jax")
 
@@ -234,7 +234,7 @@ def cmd_quickstart(args: argparse.Namespace) -> int:
 
 
 def cmd_grasp(args: argparse.Namespace) -> int:
-    from affgrasp_jax.grasp import GraspConfig, GraspError, grasp_scene, render_grasp_view, write_png
+    from affgrasp_jax.grasp import GraspConfig, grasp_scene, render_grasp_view, write_png
     from affgrasp_jax.grasp.candidates import load_candidates
     from affgrasp_jax.grasp.files import read_depth, read_matrix
 
@@ -265,10 +265,7 @@ def cmd_grasp(args: argparse.Namespace) -> int:
     if args.candidates:
         candidates = load_candidates(args.candidates, camera_to_world=E if args.candidates_frame == "camera" else None)
         print(f"imported {len(candidates)} candidates from {args.candidates} ({args.candidates_frame} frame)")
-    try:
-        result = grasp_scene(depth, K, mask, E, candidates=candidates, cfg=cfg)
-    except GraspError as err:
-        raise C.ConfigError(str(err)) from err
+    result = grasp_scene(depth, K, mask, E, candidates=candidates, cfg=cfg)
     report = result.to_dict()
     _write_json(out / "grasp.json", report)
     view = write_png(out / "grasp.png", render_grasp_view(rgb, K, mask, result.grasps, E))
@@ -360,7 +357,6 @@ def _read_grasp_rgb(path: str | None, depth: np.ndarray) -> np.ndarray:
 
 
 def cmd_train_sam(args: argparse.Namespace) -> int:
-    from affgrasp_jax.train.checkpoint import CheckpointError
     from affgrasp_jax.train.sam import SamTrainConfig, train_sam
 
     cfg = _resolve(args, SamTrainConfig, {})
@@ -369,7 +365,7 @@ def cmd_train_sam(args: argparse.Namespace) -> int:
     try:
         report = train_sam(cfg, out)
     except CheckpointError as err:
-        raise C.ConfigError(f"{err}; remove {out / 'checkpoints'} to start afresh") from err
+        raise CheckpointError(f"{err}; remove {out / 'checkpoints'} to start afresh") from err
     _write_json(out / "train_report.json", report)
     before, after = report["eval"]["before"], report["eval"]["after"]
     print(f"held-out {cfg.eval_subset} ({before['count']} samples, box + point prompts): "
@@ -517,7 +513,7 @@ def main(argv: list[str] | None = None) -> int:
     run: Callable[[argparse.Namespace], int] = args.run
     try:
         return run(args)
-    except (C.ConfigError, DataError, FileNotFoundError) as err:
+    except (InputError, FileNotFoundError) as err:
         print(f"affgrasp: error: {err}", file=sys.stderr)
         return 2
 

@@ -17,12 +17,14 @@ from typing import Any, Callable, Literal, TypeVar
 
 import yaml
 
+from affgrasp_jax.errors import InputError
+
 T = TypeVar("T")
 
 _PRESETS: dict[type, dict[str, Callable[[], Any]]] = {}
 
 
-class ConfigError(ValueError):
+class ConfigError(InputError):
     """A config value, key, file or preset that does not fit the dataclass."""
 
 

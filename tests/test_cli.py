@@ -206,3 +206,10 @@ def test_train_sam_tiny_writes_the_run_and_records_held_out_iou(tmp_path, capsys
     assert json.loads((out / "train_report.json").read_text())["eval"] == evals
     assert C.load_file(out / "config.yaml")["steps"] == 4
     assert sorted(p.name for p in (out / "checkpoints").iterdir() if p.is_dir()) == ["2", "4"]
+
+
+def test_missing_input_files_are_one_line_errors(tmp_path, capsys):
+    missing = str(tmp_path / "missing")
+    assert main(["grasp", "--depth", f"{missing}.npy", "--intrinsics", f"{missing}.json", "--mask", f"{missing}.png",
+                 "--out", str(tmp_path / "out")]) == 2
+    assert "depth file not found" in capsys.readouterr().err

@@ -8,8 +8,10 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from affgrasp_jax.errors import InputError
 
-class DataError(ValueError):
+
+class DataError(InputError):
     """A data file or entry that cannot be used; the message names the file and the reason."""
 
 

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+from affgrasp_jax.errors import InputError
 
-class GraspError(ValueError):
+
+class GraspError(InputError):
     """Input the grasp module cannot work with: a wrong shape, a bad pose, no valid depth, ..."""

@@ -15,9 +15,7 @@ from typing import Any
 import jax
 import orbax.checkpoint as ocp
 
-
-class CheckpointError(RuntimeError):
-    """A checkpoint directory that is missing, empty, or holds a step that cannot be read."""
+from affgrasp_jax.errors import CheckpointError
 
 
 class Checkpointer:

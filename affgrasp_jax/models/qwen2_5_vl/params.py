@@ -23,6 +23,7 @@ from flax import nnx, traverse_util
 from safetensors import safe_open
 from safetensors.flax import save_file
 
+from affgrasp_jax.errors import CheckpointError
 from affgrasp_jax.models.lora import merged_state
 from affgrasp_jax.parallel.partition import QWEN2_5_VL_RULES, path_name, spec_for
 
@@ -52,10 +53,6 @@ NAME_MAP: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
 
 # transformers 5 names its modules model.language_model.* and model.visual.* in memory
 _ALIASES = ((r"^model\.language_model\.", "model."), (r"^model\.visual\.", "visual."))
-
-
-class CheckpointError(ValueError):
-    """A checkpoint whose tensors do not fit the model: the message names the tensor."""
 
 
 def _regex(template: str, names: tuple[str, ...]) -> re.Pattern:

@@ -23,6 +23,7 @@ from flax import nnx
 from safetensors import safe_open
 from safetensors.flax import save_file
 
+from affgrasp_jax.errors import CheckpointError
 from affgrasp_jax.models import lora
 
 from .config import LoraConfig, Sam2Config, read_hf_config, to_hf_config
@@ -117,7 +118,7 @@ def load_pretrained(cls: type, folder: str | Path, *, config: Sam2Config | None 
         if name in tensors and tuple(tensors[name].shape) != shape:
             problems.append(f"{name}: checkpoint shape {tuple(tensors[name].shape)}, model expects {shape}")
     if problems:
-        raise ValueError(f"checkpoint {folder} does not fit the SAM 2 config: " + "; ".join(problems))
+        raise CheckpointError(f"checkpoint {folder} does not fit the SAM 2 config: " + "; ".join(problems))
     by_path = {path: (name, transposed) for name, (path, _, transposed) in table.items()}
     leaves = []
     for path, var in nnx.to_flat_state(state):
