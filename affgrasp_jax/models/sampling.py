@@ -1,9 +1,10 @@
 """Jitted group rollout of Qwen2.5-VL: KV-cache prefill once per prompt, then per-sample decoding.
 
 GRPO draws G completions of every prompt. The vision tower and the prompt prefill run once per
-prompt (B rows); their KV cache is then copied into a preallocated, donated cache of B*G rows and
-``max_new_tokens`` free slots, and one ``lax.while_loop`` decodes every sample until all rows have
-stopped or the budget is spent. Prompts are left-padded to a few bucket lengths, so a run compiles
+prompt (B rows), and their KV cache stays one copy per prompt: the B*G decoding rows attend to
+their prompt's keys as a shared prefix (``KVCache.prefix``) and write their own tokens into a
+preallocated, donated cache of ``max_new_tokens`` slots per row. One ``lax.while_loop`` decodes
+every sample until all rows have stopped or the budget is spent. Prompts are left-padded to a few bucket lengths, so a run compiles
 one prefill and one decode program per bucket (counted and logged), not one per batch.
 
 Log-probabilities. ``Rollout.logprobs`` holds, for each sampled token, ``log softmax(logits / T)``
@@ -18,6 +19,7 @@ from __future__ import annotations
 import bisect
 import dataclasses
 import logging
+import math
 from typing import Any, Sequence
 
 import jax
@@ -27,7 +29,7 @@ from flax import nnx, struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from affgrasp_jax.config import ConfigError, register_preset
-from affgrasp_jax.models.qwen2_5_vl import KVCache, Qwen2_5_VLConfig, continuation_position_ids, forward, prepare_inputs
+from affgrasp_jax.models.qwen2_5_vl import KVCache, Qwen2_5_VLConfig, SharedPrefix, continuation_position_ids, forward, prepare_inputs
 from affgrasp_jax.parallel.partition import spec_for
 
 log = logging.getLogger(__name__)
@@ -126,33 +128,55 @@ def truncate_logits(logits: jax.Array, top_k: int, top_p: float) -> jax.Array:
     return logits
 
 
-def draw_from(probs: jax.Array, keys: jax.Array) -> jax.Array:
-    """One token per row of ``probs`` (B, V) by inverting its cumulative distribution at a uniform draw.
+def _last_positive(x: jax.Array) -> jax.Array:
+    """Index of the last entry > 0 along the last axis (0 when there is none)."""
+    return x.shape[-1] - 1 - jnp.argmax(x[..., ::-1] > 0, axis=-1)
 
-    One uniform number per row instead of ``jax.random.categorical``'s V Gumbel draws: on a CPU the
-    random bits for a 32 x 32k vocabulary cost more than the decode step's attention. A token of
-    probability 0 is never drawn (its cumulative value equals its predecessor's).
+
+def draw_from(weights: jax.Array, keys: jax.Array) -> jax.Array:
+    """One token per row of ``weights`` (B, V) >= 0, drawn with probability proportional to its weight.
+
+    The cumulative distribution is inverted at one uniform draw per row, not ``jax.random.categorical``'s
+    V Gumbel draws (on a CPU the random bits for a 32 x 32k vocabulary cost more than the decode
+    step's attention). It is inverted in two levels, over the sums of blocks of about sqrt(V)
+    tokens and then within the chosen block, because a cumulative sum along a whole 32k-151k
+    vocabulary is several times slower than the decode step's matmuls on a CPU. A token of weight
+    0 is never drawn: its cumulative value equals its predecessor's.
     """
-    cdf = jnp.cumsum(probs, axis=-1)
+    rows, vocab = weights.shape
+    block = 128 * max(1, math.ceil(math.sqrt(vocab) / 128))
+    blocks = jnp.pad(weights, ((0, 0), (0, -vocab % block))).reshape(rows, -1, block)
+    sums = blocks.sum(-1)
+    cdf = jnp.cumsum(sums, axis=-1)
     tiny = float(np.finfo(np.float32).tiny)
     u = jax.vmap(lambda key: jax.random.uniform(key, (), jnp.float32, minval=tiny))(keys) * cdf[:, -1]
-    return jnp.minimum(jnp.sum(cdf < u[:, None], axis=-1), probs.shape[-1] - 1)
+    chosen = jnp.minimum(jnp.sum(cdf < u[:, None], axis=-1), _last_positive(sums))
+    before = jnp.take_along_axis(cdf - sums, chosen[:, None], axis=-1)
+    inside = jnp.take_along_axis(blocks, chosen[:, None, None], axis=1)[:, 0]
+    # the exclusive prefix is below u by the block choice; the last positive weight takes the rounding slack
+    within = jnp.minimum(jnp.sum(before + jnp.cumsum(inside, axis=-1) < u[:, None], axis=-1), _last_positive(inside))
+    return chosen * block + within
 
 
 def sample_step(logits: jax.Array, keys: jax.Array, step: jax.Array, cfg: SamplerConfig) -> tuple[jax.Array, jax.Array]:
     """(tokens, log-probs) of one step from float32 ``logits`` (B, V); row i draws with ``fold_in(keys[i], step)``.
 
     Drawing from each row's own key makes a row's samples independent of the batch it sits in
-    (prefix-shared vs repeated prompts, sharded vs not).
+    (prefix-shared vs repeated prompts, sharded vs not). One pass of ``exp`` serves both the draw
+    and the log-probability ``scaled[token] - log sum exp(scaled)``.
     """
-    logprobs = jax.nn.log_softmax(logits / cfg.logprob_temperature, axis=-1)
+    scaled = logits / cfg.logprob_temperature
+    top = jnp.max(scaled, axis=-1, keepdims=True)
+    weights = jnp.exp(scaled - top)
+    log_norm = top[:, 0] + jnp.log(jnp.sum(weights, axis=-1))
     if cfg.greedy:
         tokens = jnp.argmax(logits, axis=-1)
     else:
-        truncated = cfg.top_k or cfg.top_p < 1
-        probs = jax.nn.softmax(truncate_logits(logprobs, cfg.top_k, cfg.top_p), axis=-1) if truncated else jnp.exp(logprobs)
-        tokens = draw_from(probs, jax.vmap(jax.random.fold_in, (0, None))(keys, step))
-    return tokens.astype(jnp.int32), jnp.take_along_axis(logprobs, tokens[:, None], axis=-1)[:, 0]
+        if cfg.top_k or cfg.top_p < 1:
+            weights = jnp.exp(truncate_logits(scaled, cfg.top_k, cfg.top_p) - top)
+        tokens = draw_from(weights, jax.vmap(jax.random.fold_in, (0, None))(keys, step))
+    tokens = tokens.astype(jnp.int32)
+    return tokens, jnp.take_along_axis(scaled, tokens[:, None], axis=-1)[:, 0] - log_norm
 
 
 def bucket_length(length: int, buckets: Sequence[int]) -> int:
@@ -178,8 +202,8 @@ def left_pad(input_ids: np.ndarray, attention_mask: np.ndarray, length: int, pad
     )
 
 
-# KV cache (layers, rows, slots, kv heads, head dim): rows over data/fsdp, kv heads over tensor
-CACHE_SPEC = P(None, ("data", "fsdp"), None, "tensor", None)
+# a layer's KV cache (rows, kv heads, slots, head dim): rows over data/fsdp, kv heads over tensor
+CACHE_SPEC = P(("data", "fsdp"), "tensor", None, None)
 
 
 def fitted_sharding(mesh: Mesh, shape: tuple[int, ...], spec: P) -> NamedSharding:
@@ -222,11 +246,9 @@ class RolloutEngine:
     def _constrain_cache(self, cache: KVCache) -> KVCache:
         if self.mesh is None:
             return cache
-        sharding = fitted_sharding(self.mesh, cache.keys.shape, CACHE_SPEC)
-        return cache.replace(
-            keys=jax.lax.with_sharding_constraint(cache.keys, sharding),
-            values=jax.lax.with_sharding_constraint(cache.values, sharding),
-        )
+        sharding = fitted_sharding(self.mesh, cache.keys[0].shape, CACHE_SPEC)
+        place = lambda arrays: tuple(jax.lax.with_sharding_constraint(a, sharding) for a in arrays)
+        return cache.replace(keys=place(cache.keys), values=place(cache.values))
 
     def _prefill(self, states, input_ids, attention_mask, position_ids, pixel_values, vision_layout):
         """Last-position float32 logits (B, V) and the prompt's KV cache (B rows, prompt-length slots)."""
@@ -236,6 +258,7 @@ class RolloutEngine:
         out = forward(
             self.graphdef, *states, input_ids=self._constrain(input_ids), attention_mask=self._constrain(attention_mask),
             position_ids=self._constrain(position_ids, 1), pixel_values=pixel_values, vision_layout=vision_layout, cache=cache,
+            logits_to_keep=1,
         )
         return out.logits[:, -1].astype(jnp.float32), self._constrain_cache(out.cache)
 
@@ -245,18 +268,15 @@ class RolloutEngine:
         ``logits`` (B, V), ``prompt_cache`` and ``prompt_mask`` (B, S) are per prompt;
         ``next_position`` (B*G,) is the M-RoPE position of the first new token; ``keys`` (B*G,).
         """
-        self._traced("decode", buffer.keys.shape)
+        self._traced("decode", buffer.keys[0].shape)
         cfg, group = self.config, self.config.group_size
-        rows, s, n = keys.shape[0], prompt_mask.shape[1], cfg.max_new_tokens
+        rows, n = keys.shape[0], cfg.max_new_tokens
         stop = jnp.asarray(cfg.stop_token_ids or (-1,), jnp.int32)
-        # prefix sharing: the prompt's keys/values are copied into each of its G rows' cache
-        cache = self._constrain_cache(KVCache(
-            keys=buffer.keys.at[:, :, :s].set(jnp.repeat(prompt_cache.keys, group, axis=1)),
-            values=buffer.values.at[:, :, :s].set(jnp.repeat(prompt_cache.values, group, axis=1)),
-            index=jnp.asarray(s, jnp.int32),
-        ))
-        # new slots are all visible: the causal mask hides those not written yet
-        mask = self._constrain(jnp.concatenate([jnp.repeat(prompt_mask, group, axis=0), jnp.ones((rows, n), prompt_mask.dtype)], 1))
+        # prefix sharing: each row attends to its prompt's keys/values, kept once per prompt
+        prefix = SharedPrefix(keys=prompt_cache.keys, values=prompt_cache.values, mask=prompt_mask, group=group)
+        cache = self._constrain_cache(buffer.replace(index=jnp.zeros((), jnp.int32), prefix=prefix))
+        # the own slots are all visible: the causal mask hides those not written yet
+        mask = self._constrain(jnp.ones((rows, n), prompt_mask.dtype))
         token, logprob = sample_step(jnp.repeat(logits, group, axis=0), keys, jnp.asarray(0), cfg)
         tokens = jnp.full((rows, n), cfg.pad_token_id, jnp.int32).at[:, 0].set(token)
         logprobs = jnp.zeros((rows, n), jnp.float32).at[:, 0].set(logprob)
@@ -283,7 +303,7 @@ class RolloutEngine:
 
         carry = (jnp.asarray(1, jnp.int32), token, finished, cache, tokens, logprobs, valid)
         steps, _, _, cache, tokens, logprobs, valid = jax.lax.while_loop(keep_going, body, carry)
-        return {"completion_ids": tokens, "completion_mask": valid, "logprobs": logprobs, "steps": steps}, cache
+        return {"completion_ids": tokens, "completion_mask": valid, "logprobs": logprobs, "steps": steps}, cache.replace(prefix=None)
 
     def _buffer(self, rows: int, slots: int) -> KVCache:
         """The decode cache of this shape: reused across calls (each decode donates and returns it)."""
@@ -291,8 +311,9 @@ class RolloutEngine:
         if key not in self._buffers:
             cache = KVCache.init(self.model_config.text, rows, slots, jnp.dtype(self.model_config.dtype))
             if self.mesh is not None:
-                sharding = fitted_sharding(self.mesh, cache.keys.shape, CACHE_SPEC)
-                cache = jax.device_put(cache, KVCache(keys=sharding, values=sharding, index=NamedSharding(self.mesh, P())))
+                sharding = fitted_sharding(self.mesh, cache.keys[0].shape, CACHE_SPEC)
+                layers = (sharding,) * len(cache.keys)
+                cache = jax.device_put(cache, KVCache(keys=layers, values=layers, index=NamedSharding(self.mesh, P())))
             self._buffers[key] = cache
         return self._buffers.pop(key)
 
@@ -319,7 +340,7 @@ class RolloutEngine:
         self, states: tuple[nnx.State, ...], prepared: dict[str, Any], logits: jax.Array, prompt_cache: KVCache, keys: jax.Array
     ) -> dict[str, jax.Array]:
         """The jitted decode loop of B*G rows on the engine's reused cache buffer for this shape."""
-        shape = (keys.shape[0], prepared["input_ids"].shape[1] + self.config.max_new_tokens)
+        shape = (keys.shape[0], self.config.max_new_tokens)
         buffer = self._buffer(*shape)
         out, self._buffers[shape] = self.decode(
             states, buffer, logits, prompt_cache, prepared["attention_mask"], prepared["next_position"], keys

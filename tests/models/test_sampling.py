@@ -198,6 +198,18 @@ def test_draws_follow_the_distribution_and_skip_zero_probability_tokens():
     np.testing.assert_allclose(freq, np.asarray(probs), atol=0.015)
 
 
+def test_draws_over_many_blocks_follow_the_distribution():
+    # 1000 tokens: blocks of 128 with a padded last block; zero weights at block edges and the end
+    weights = np.zeros(1000, np.float32)
+    weights[[0, 127, 128, 300, 640, 767, 999]] = [2, 1, 3, 0.5, 1.5, 1, 1]
+    weights[[129, 768, 998]] = 0
+    n = 40000
+    tokens = np.asarray(draw_from(jnp.broadcast_to(jnp.asarray(weights), (n, 1000)), jax.random.split(jax.random.key(1), n)))
+    freq = np.bincount(tokens, minlength=1000) / n
+    assert set(np.flatnonzero(freq)) <= set(np.flatnonzero(weights))
+    np.testing.assert_allclose(freq, weights / weights.sum(), atol=0.01)
+
+
 def test_text_is_decoded_up_to_the_length(models):
     _, ours, graphdef, state = models
 

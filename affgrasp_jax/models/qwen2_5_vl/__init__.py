@@ -3,7 +3,7 @@
 from .config import Qwen2_5_VLConfig, TextConfig, VisionConfig, from_hf_config, to_hf_config
 from .modeling import TEXT_LORA_PATTERN, CausalLMOutput, Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs
 from .rope import continuation_position_ids, get_rope_index
-from .text import KVCache
+from .text import KVCache, SharedPrefix
 from .vision import VisionLayout, vision_layout
 
 __all__ = [
@@ -11,6 +11,7 @@ __all__ = [
     "KVCache",
     "Qwen2_5_VLConfig",
     "Qwen2_5_VLForConditionalGeneration",
+    "SharedPrefix",
     "TEXT_LORA_PATTERN",
     "TextConfig",
     "VisionConfig",

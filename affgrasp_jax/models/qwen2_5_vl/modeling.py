@@ -106,6 +106,7 @@ class Qwen2_5_VLForConditionalGeneration(nnx.Module):
         output_hidden_states: bool = False,
         vision_layout: VisionLayout | None = None,
         rope_deltas: jax.Array | None = None,
+        logits_to_keep: int = 0,
     ) -> CausalLMOutput:
         """Logits of ``input_ids`` (B, T).
 
@@ -113,6 +114,8 @@ class Qwen2_5_VLForConditionalGeneration(nnx.Module):
         (3, B, T) M-RoPE ids (computed from the inputs when absent; required with a cache, see
         ``prepare_inputs`` and ``rope.continuation_position_ids``). ``vision_layout`` and
         ``rope_deltas`` are ``prepare_inputs``'s; under jit pass them instead of ``image_grid_thw``.
+        ``logits_to_keep`` > 0 computes the logits of the last that many positions only (a prefill
+        needs just the last one), as transformers' argument of that name.
         """
         if cache is not None and (attention_mask is None or position_ids is None):
             raise ValueError("with a KV cache pass attention_mask over the cache length and position_ids (prepare_inputs)")
@@ -139,6 +142,8 @@ class Qwen2_5_VLForConditionalGeneration(nnx.Module):
         hidden, all_hidden, new_cache = self.model(
             embeds, jnp.asarray(position_ids), jnp.asarray(attention_mask), cache, output_hidden_states
         )
+        if logits_to_keep:
+            hidden = hidden[:, -logits_to_keep:]
         if self.lm_head is None:
             weight = self.model.embed_tokens.weight[...].astype(hidden.dtype)
             logits = jnp.einsum("btd,vd->btv", hidden, weight, preferred_element_type=jnp.float32).astype(hidden.dtype)

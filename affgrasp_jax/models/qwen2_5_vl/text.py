@@ -12,17 +12,64 @@ from .rope import apply_rotary, mrope_cos_sin
 
 
 @struct.dataclass
+class SharedPrefix:
+    """Keys and values of B prompts, each shared by ``group`` consecutive rows of a decode cache.
+
+    A GRPO rollout decodes G samples of every prompt: the prompt's keys and values are kept once
+    per prompt (per layer ``(B, kv_heads, prompt_len, head_dim)``) instead of G times, so the cache
+    is smaller and every decode step reads the prompt part once per group. ``mask`` ``(B,
+    prompt_len)`` is 1 on the prompt's real (not padding) tokens. ``layer(i)`` is layer i's view,
+    with single arrays as ``keys`` and ``values``.
+    """
+
+    keys: tuple[jax.Array, ...] | jax.Array
+    values: tuple[jax.Array, ...] | jax.Array
+    mask: jax.Array
+    group: int = struct.field(pytree_node=False)
+
+    def layer(self, i: int) -> "SharedPrefix":
+        return self.replace(keys=self.keys[i], values=self.values[i])
+
+
+@struct.dataclass
 class KVCache:
-    """Keys and values of every layer, (layers, B, max_len, kv_heads, head_dim), and the next write slot."""
+    """Keys and values of every layer and the next write slot.
+
+    One array per layer, ``(B, kv_heads, max_len, head_dim)``: head-major, so that a decode step's
+    attention reads each head's keys as one contiguous block, and per layer, so that writing a
+    token updates that layer's array in place and reading it needs no slice of an all-layer array.
+    ``prefix``, when set, holds keys and values every row also attends to, before its own slots
+    (the prompts of a group rollout).
+    """
+
+    keys: tuple[jax.Array, ...]
+    values: tuple[jax.Array, ...]
+    index: jax.Array  # int32 scalar: slot where the next tokens are written
+    prefix: SharedPrefix | None = None
+
+    @classmethod
+    def init(cls, cfg: TextConfig, batch: int, max_len: int, dtype=jnp.float32, prefix: SharedPrefix | None = None) -> "KVCache":
+        shape = (batch, cfg.num_key_value_heads, max_len, cfg.head_dim)
+        layers = range(cfg.num_hidden_layers)
+        return cls(
+            keys=tuple(jnp.zeros(shape, dtype) for _ in layers), values=tuple(jnp.zeros(shape, dtype) for _ in layers),
+            index=jnp.zeros((), jnp.int32), prefix=prefix,
+        )
+
+    @property
+    def max_len(self) -> int:
+        """Slots per row (not counting a shared prefix)."""
+        return self.keys[0].shape[2]
+
+
+@struct.dataclass
+class LayerCache:
+    """One layer's view of a ``KVCache``: its key/value arrays, the write slot and its shared prefix."""
 
     keys: jax.Array
     values: jax.Array
-    index: jax.Array  # int32 scalar: slot where the next tokens are written
-
-    @classmethod
-    def init(cls, cfg: TextConfig, batch: int, max_len: int, dtype=jnp.float32) -> "KVCache":
-        shape = (cfg.num_hidden_layers, batch, max_len, cfg.num_key_value_heads, cfg.head_dim)
-        return cls(keys=jnp.zeros(shape, dtype), values=jnp.zeros(shape, dtype), index=jnp.zeros((), jnp.int32))
+    slot: jax.Array
+    prefix: SharedPrefix | None
 
 
 class Attention(nnx.Module):
@@ -40,33 +87,59 @@ class Attention(nnx.Module):
         cos: jax.Array,
         sin: jax.Array,
         mask: jax.Array,
-        cached: tuple[jax.Array, jax.Array, int, jax.Array] | None,
+        cached: LayerCache | None,
     ) -> tuple[jax.Array, tuple[jax.Array, jax.Array] | None]:
-        """``mask`` (B, T, K) says which of the K keys each of the T queries sees.
+        """``mask`` (B, T, K) says which of the K keys (own cache slots, or the T inputs) each query sees.
 
-        ``cached`` = (keys, values of every layer, this layer's index, write slot): the new keys and
-        values are written into the all-layer arrays in place, so a decode step moves only the new
-        token's entries instead of copying the whole cache.
+        With ``cached`` the new keys and values are written at its slot into this layer's arrays,
+        which are returned; queries see the shared prefix (if any), then the own slots.
         """
         b, t, _ = x.shape
         q = apply_rotary(self.q_proj(x).reshape(b, t, self.num_heads, self.head_dim), cos, sin)
-        k = apply_rotary(self.k_proj(x).reshape(b, t, self.num_kv, self.head_dim), cos, sin)
-        v = self.v_proj(x).reshape(b, t, self.num_kv, self.head_dim)
-        new_cache = None
+        k = apply_rotary(self.k_proj(x).reshape(b, t, self.num_kv, self.head_dim), cos, sin).transpose(0, 2, 1, 3)
+        v = self.v_proj(x).reshape(b, t, self.num_kv, self.head_dim).transpose(0, 2, 1, 3)
+        new_cache = prefix = None
         if cached is not None:
-            all_k, all_v, layer, slot = cached
             zero = jnp.zeros((), jnp.int32)
-            where = (jnp.asarray(layer, jnp.int32), zero, slot, zero, zero)
-            all_k = jax.lax.dynamic_update_slice(all_k, k[None].astype(all_k.dtype), where)
-            all_v = jax.lax.dynamic_update_slice(all_v, v[None].astype(all_v.dtype), where)
-            new_cache = (all_k, all_v)
-            k, v = all_k[layer].astype(x.dtype), all_v[layer].astype(x.dtype)
-        groups = self.num_heads // self.num_kv
-        q = q.reshape(b, t, self.num_kv, groups, self.head_dim)
-        scores = jnp.einsum("btngd,bsnd->bngts", q, k, preferred_element_type=jnp.float32) * self.head_dim**-0.5
-        probs = masked_softmax(scores, mask[:, None, None, :, :], x.dtype)
-        out = jnp.einsum("bngts,bsnd->btngd", probs, v, preferred_element_type=jnp.float32).astype(x.dtype).reshape(b, t, -1)
-        return self.o_proj(out), new_cache
+            where = (zero, zero, cached.slot, zero)
+            k = jax.lax.dynamic_update_slice(cached.keys, k.astype(cached.keys.dtype), where)
+            v = jax.lax.dynamic_update_slice(cached.values, v.astype(cached.values.dtype), where)
+            new_cache = (k, v)
+            prefix = cached.prefix
+        q = q.reshape(b, t, self.num_kv, self.num_heads // self.num_kv, self.head_dim)
+        out = grouped_attention(q, k.astype(x.dtype), v.astype(x.dtype), mask, self.head_dim**-0.5, prefix)
+        return self.o_proj(out.astype(x.dtype).reshape(b, t, -1)), new_cache
+
+
+def grouped_attention(
+    q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, scale: float, prefix: SharedPrefix | None = None
+) -> jax.Array:
+    """Softmax attention of GQA queries (B, T, kv, groups, D) over head-major keys/values (B, kv, K, D).
+
+    ``mask`` (B, T, K). With a ``prefix`` every row also attends to its group's prefix: the scores
+    of both parts share one softmax, so this equals attention over the concatenated keys, while
+    the prefix is read once per group (the G rows' queries in one matmul). Scores and softmax in
+    float32; returns (B, T, kv, groups, D) in float32.
+    """
+    scores = jnp.einsum("btngd,bnsd->bngts", q, k, preferred_element_type=jnp.float32) * scale
+    mask = mask[:, None, None]
+    if prefix is None:
+        probs = masked_softmax(scores, mask, v.dtype)
+        return jnp.einsum("bngts,bnsd->btngd", probs, v, preferred_element_type=jnp.float32)
+    group = prefix.group
+    b, t, n, g, d = q.shape
+    grouped = q.reshape(b // group, group, t, n, g, d)
+    pscores = jnp.einsum("bGtngd,bnpd->bGngtp", grouped, prefix.keys.astype(q.dtype), preferred_element_type=jnp.float32)
+    plen = pscores.shape[-1]
+    pscores = pscores.reshape(b, n, g, t, plen) * scale
+    pmask = jnp.broadcast_to(jnp.repeat(prefix.mask.astype(bool), group, axis=0)[:, None, None, None], (b, 1, 1, t, plen))
+    probs = masked_softmax(
+        jnp.concatenate([pscores, scores], axis=-1), jnp.concatenate([pmask, jnp.broadcast_to(mask, (b, 1, 1, t, mask.shape[-1]))], -1), v.dtype
+    )
+    pprobs = probs[..., :plen].reshape(b // group, group, n, g, t, plen)
+    out = jnp.einsum("bngts,bnsd->btngd", probs[..., plen:], v, preferred_element_type=jnp.float32)
+    shared = jnp.einsum("bGngtp,bnpd->bGtngd", pprobs, prefix.values.astype(v.dtype), preferred_element_type=jnp.float32)
+    return out + shared.reshape(out.shape)
 
 
 class DecoderLayer(nnx.Module):
@@ -112,7 +185,10 @@ class TextModel(nnx.Module):
         cache: KVCache | None = None,
         output_hidden_states: bool = False,
     ) -> tuple[jax.Array, tuple[jax.Array, ...] | None, KVCache | None]:
-        """``attention_mask`` is (B, T) without a cache and (B, cache length) with one (1 = a real token)."""
+        """``attention_mask`` is (B, T) without a cache and (B, ``cache.max_len``) with one (1 = a real token).
+
+        A cache's shared prefix brings its own mask; ``attention_mask`` covers the rows' own slots.
+        """
         b, t, _ = inputs_embeds.shape
         start = jnp.zeros((), jnp.int32) if cache is None else cache.index
         query_slot = start + jnp.arange(t)
@@ -121,19 +197,23 @@ class TextModel(nnx.Module):
         cos, sin = mrope_cos_sin(position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.cfg.mrope_section, self.dtype)
         x = inputs_embeds
         hidden = [x] if output_hidden_states else None
-        keys, values = (None, None) if cache is None else (cache.keys, cache.values)
+        keys, values = [], []
         run = _run_layer_remat if self.remat else _run_layer
         for i, layer in enumerate(self.layers):
-            cached = None if cache is None else (keys, values, i, start)
+            cached = None
+            if cache is not None:
+                prefix = None if cache.prefix is None else cache.prefix.layer(i)
+                cached = LayerCache(keys=cache.keys[i], values=cache.values[i], slot=start, prefix=prefix)
             x, kv = run(layer, x, cos, sin, mask, cached)
             if kv is not None:
-                keys, values = kv
+                keys.append(kv[0])
+                values.append(kv[1])
             if hidden is not None:
                 hidden.append(x)
         x = self.norm(x)
         if hidden is not None:
             hidden[-1] = x  # transformers reports the last layer's output after the final norm
-        new_cache = None if cache is None else KVCache(keys=keys, values=values, index=start + t)
+        new_cache = None if cache is None else cache.replace(keys=tuple(keys), values=tuple(values), index=start + t)
         return x, None if hidden is None else tuple(hidden), new_cache
 
 

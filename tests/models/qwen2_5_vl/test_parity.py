@@ -214,7 +214,7 @@ def test_kv_cache_prefill_then_decode_matches_full_forward(untied):
     prefix, steps = ids.shape[1] - 2, 2
     model = ours.model
     cache = KVCache.init(model.config.text, batch=2, max_len=ids.shape[1] + 3)
-    cache_mask = np.zeros((2, cache.keys.shape[2]), np.int64)
+    cache_mask = np.zeros((2, cache.max_len), np.int64)
     cache_mask[:, : ids.shape[1]] = mask
     prepared = prepare_inputs(model.config, ids[:, :prefix], mask[:, :prefix], grids)
     with jax.default_matmul_precision("highest"):
