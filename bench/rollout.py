@@ -5,7 +5,8 @@ exactly 128 new tokens per sample (no stop tokens) at temperature 1 without trun
 bfloat16. Reports generated tokens per second, the prefill / decode split, and per decode step the
 memory-bound floor (bytes of weights + KV cache read per step / this machine's measured memory
 bandwidth) and the compute-bound floor (matmul FLOPs per step / this machine's measured rate for a
-matmul of the LM head's shape) next to the measured step time. transformers runs ``REF_NEW_TOKENS``
+matmul of the LM head's shape) next to the measured step time, and the ratio our engine would reach
+with every decode step at that compute floor (the ceiling this machine allows). transformers runs ``REF_NEW_TOKENS``
 new tokens (lower it to fit a slow machine's time budget; its tokens/s is then over that many). The
 LAST line printed is one JSON object with the figures.
 """
@@ -60,15 +61,17 @@ def matmul_rate(rows: int, dim: int, vocab: int, dtype: str) -> float:
     return 2 * rows * dim * vocab / best
 
 
-def decode_bytes_per_step(state: nnx.State, cfg: Qwen2_5_VLConfig, rows: int, slots: int) -> tuple[int, int]:
-    """(weights, KV cache) bytes read by one decode step: the text decoder and LM head, the whole cache buffer."""
+def decode_bytes_per_step(state: nnx.State, cfg: Qwen2_5_VLConfig, prompt_slots: int, own_slots: int) -> tuple[int, int]:
+    """(weights, KV cache) bytes read by one decode step: the text decoder and LM head; the shared
+    prompt cache (``prompt_slots`` = prompts x prompt length) and the rows' own slots (rows x new tokens)."""
     weights = 0
     for path, var in nnx.to_flat_state(state):
         if path[0] == "visual" or path[:2] == ("model", "embed_tokens") and not cfg.tie_word_embeddings:
             continue  # the vision tower is not run, and one embedding row per token is negligible
         weights += var.get_value().nbytes
     t = cfg.text
-    cache = 2 * t.num_hidden_layers * rows * slots * t.num_key_value_heads * t.head_dim * np.dtype(cfg.dtype).itemsize
+    per_slot = 2 * t.num_hidden_layers * t.num_key_value_heads * t.head_dim * np.dtype(cfg.dtype).itemsize
+    cache = per_slot * (prompt_slots + own_slots)
     return weights, cache
 
 
@@ -81,7 +84,7 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> dict[st
     engine = RolloutEngine(graphdef, model.config, sampler)
     prepared = engine.prepare(inputs["input_ids"], None, inputs["image_grid_thw"])
     pixels = jax.numpy.asarray(inputs["pixel_values"], model.config.dtype)
-    rows, slots = PROMPTS * GROUP, prepared["input_ids"].shape[1] + NEW_TOKENS
+    rows = PROMPTS * GROUP
 
     def once(seed: int) -> tuple[float, float]:
         start = time.perf_counter()
@@ -94,7 +97,7 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> dict[st
     once(0)  # compilation
     runs = [once(seed) for seed in range(1, REPEATS + 1)]
     prefill, decode = statistics.median(r[0] for r in runs), statistics.median(r[1] for r in runs)
-    weights, cache = decode_bytes_per_step(state, model.config, rows, slots)
+    weights, cache = decode_bytes_per_step(state, model.config, PROMPTS * prepared["input_ids"].shape[1], rows * NEW_TOKENS)
     # every decode-step matmul weight is read once per row: 2 FLOPs per weight and row
     flops = 2 * rows * weights // np.dtype(dtype).itemsize
     rate = matmul_rate(rows, model.config.text.hidden_size, model.config.text.vocab_size, dtype)
@@ -135,17 +138,21 @@ def main() -> None:
             ours = time_ours(folder, ours_dtype, inputs)
             ref_tok_s = time_reference(reference, torch_dtype, inputs, REF_NEW_TOKENS)
             floor = (ours["weights_bytes"] + ours["cache_bytes"]) / bandwidth
+            # the best ratio this machine allows: our prefill, then every step at the compute floor
+            best_tok_s = PROMPTS * GROUP * NEW_TOKENS / (ours["prefill_s"] + (NEW_TOKENS - 1) * ours["compute_floor_s"])
             print(
                 f"{name}: ours {ours['tok_s']:.0f} tok/s (prefill {ours['prefill_s'] * 1e3:.0f} ms, decode {ours['decode_s']:.2f} s,"
                 f" step {ours['step_s'] * 1e3:.1f} ms vs memory floor {floor * 1e3:.1f} ms for"
                 f" {ours['weights_bytes'] / 1e6:.0f} MB weights + {ours['cache_bytes'] / 1e6:.0f} MB KV cache,"
                 f" compute floor {ours['compute_floor_s'] * 1e3:.1f} ms at {ours['gflop_s']:.0f} GFLOP/s),"
-                f" transformers {ref_tok_s:.0f} tok/s over {REF_NEW_TOKENS} new tokens, ratio {ours['tok_s'] / ref_tok_s:.2f}",
+                f" transformers {ref_tok_s:.0f} tok/s over {REF_NEW_TOKENS} new tokens, ratio {ours['tok_s'] / ref_tok_s:.2f}"
+                f" (at the compute floor: {best_tok_s / ref_tok_s:.2f})",
                 file=sys.stderr,
             )
             figures.update({
                 f"ours_{name}_tok_s": round(ours["tok_s"], 1), f"ref_{name}_tok_s": round(ref_tok_s, 1),
-                f"ratio_{name}": round(ours["tok_s"] / ref_tok_s, 2), f"ref_{name}_new_tokens": REF_NEW_TOKENS,
+                f"ratio_{name}": round(ours["tok_s"] / ref_tok_s, 2), f"ratio_at_compute_floor_{name}": round(best_tok_s / ref_tok_s, 2),
+                f"ref_{name}_new_tokens": REF_NEW_TOKENS,
                 f"prefill_{name}_s": round(ours["prefill_s"], 4), f"decode_{name}_s": round(ours["decode_s"], 4),
                 f"step_{name}_ms": round(ours["step_s"] * 1e3, 2), f"floor_{name}_ms": round(floor * 1e3, 2),
                 f"compute_floor_{name}_ms": round(ours["compute_floor_s"] * 1e3, 2), f"matmul_{name}_gflop_s": round(ours["gflop_s"], 1),
