@@ -6,15 +6,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
-
-def f32_accumulating_dot(lhs: jax.Array, rhs: jax.Array, dimension_numbers, precision=None, **kwargs) -> jax.Array:
-    """``lax.dot_general`` accumulating in float32, result in the input dtype.
-
-    For bfloat16 this is both closer to torch (which accumulates in float32) and, on CPU, about
-    twice as fast as a bfloat16-output dot; for float32 it is the plain dot.
-    """
-    out = jax.lax.dot_general(lhs, rhs, dimension_numbers, precision=precision, preferred_element_type=jnp.float32, **kwargs)
-    return out.astype(lhs.dtype)
+from affgrasp_jax.models.precision import f32_accumulating_dot
 
 
 def linear(in_features: int, out_features: int, *, bias: bool, dtype, param_dtype, rngs: nnx.Rngs) -> nnx.Linear:

@@ -48,13 +48,14 @@ class MultiScaleAttention(nnx.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         n, h, w, _ = x.shape
         qkv = self.qkv(x).reshape(n, h * w, 3, self.num_heads, -1)
-        query, key, value = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
+        query = qkv[:, :, 0]
         if self.query_stride:
             query = max_pool(query.reshape(n, h, w, -1), self.query_stride)
             h, w = query.shape[1:3]
             query = query.reshape(n, h * w, self.num_heads, -1)
-        out = attention(query, key, value, self.scale)
-        return self.proj(out.reshape(n, h, w, -1))
+        key, value = (qkv[:, :, i].transpose(0, 2, 1, 3) for i in (1, 2))
+        out = attention(query.transpose(0, 2, 1, 3), key, value, self.scale)
+        return self.proj(out.transpose(0, 2, 1, 3).reshape(n, h, w, -1))
 
 
 class MultiScaleBlock(nnx.Module):

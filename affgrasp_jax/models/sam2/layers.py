@@ -2,7 +2,8 @@
 
 Modules keep transformers' attribute names so that a parameter's path here is its tensor name in
 a Hugging Face checkpoint (see ``params.py``). Layers Flax already has (``nnx.Linear``,
-``nnx.LayerNorm``, ``nnx.Conv``) are used as they are; the few PyTorch layers without a Flax twin
+``nnx.LayerNorm``, ``nnx.Conv``) are used as they are (products accumulating in float32, see
+``affgrasp_jax.models.precision``); the few PyTorch layers without a Flax twin
 (``nn.Embedding``, ``nn.ConvTranspose2d`` with kernel = stride, raw tensors) store a ``weight`` in
 PyTorch's own layout.
 """
@@ -18,14 +19,16 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from affgrasp_jax.models.precision import einsum, f32_accumulating_conv, f32_accumulating_dot
+
 
 class Buffer(nnx.Variable):
     """A fixed tensor of the checkpoint (PyTorch buffer): loaded and saved, never trained."""
 
 
 def linear(rngs: nnx.Rngs, in_features: int, out_features: int) -> nnx.Linear:
-    """``nnx.Linear`` with bias; its kernel is ``(in, out)``, the transpose of PyTorch's weight."""
-    return nnx.Linear(in_features, out_features, rngs=rngs)
+    """``nnx.Linear`` with bias, accumulating in float32; its kernel is ``(in, out)``, the transpose of PyTorch's weight."""
+    return nnx.Linear(in_features, out_features, rngs=rngs, dot_general=f32_accumulating_dot)
 
 
 def layer_norm(rngs: nnx.Rngs, features: int, eps: float) -> nnx.LayerNorm:
@@ -61,7 +64,7 @@ class ConvTranspose2x2(nnx.Module):
     def __call__(self, x: jax.Array) -> jax.Array:
         b, h, w, _ = x.shape
         # Non-overlapping kernel: a per-pixel matmul, then the 2 x 2 blocks are interleaved.
-        y = jnp.einsum("bhwi,ioyx->bhywxo", x, self.weight[...])
+        y = einsum("bhwi,ioyx->bhywxo", x, self.weight[...])
         return y.reshape(b, 2 * h, 2 * w, -1) + self.bias[...]
 
 
@@ -85,10 +88,14 @@ class FeedForward(nnx.Module):
 
 
 def attention(query: jax.Array, key: jax.Array, value: jax.Array, scale: float) -> jax.Array:
-    """Softmax attention over ``(batch, tokens, heads, head_dim)`` inputs, softmax in float32."""
-    logits = jnp.einsum("bqhd,bkhd->bhqk", query * jnp.asarray(scale, query.dtype), key)
-    weights = jax.nn.softmax(logits.astype(jnp.float32), axis=-1).astype(value.dtype)
-    return jnp.einsum("bhqk,bkhd->bqhd", weights, value)
+    """Softmax attention over head-major ``(batch, heads, tokens, head_dim)`` inputs, softmax in float32.
+
+    Head-major operands are the plain batched-matmul layout, so XLA runs both products without
+    transposing the inputs first.
+    """
+    logits = jnp.einsum("bhqd,bhkd->bhqk", query * jnp.asarray(scale, query.dtype), key, preferred_element_type=jnp.float32)
+    weights = jax.nn.softmax(logits, axis=-1).astype(value.dtype)
+    return einsum("bhqk,bhkd->bhqd", weights, value)
 
 
 def max_pool(x: jax.Array, stride: int) -> jax.Array:
@@ -126,6 +133,7 @@ def bicubic_matrix(in_size: int, out_size: int) -> np.ndarray:
 
 def conv(rngs: nnx.Rngs, in_features: int, out_features: int, kernel: int, stride: int = 1,
          padding: int = 0) -> nnx.Conv:
-    """An NHWC ``nnx.Conv`` with PyTorch's symmetric integer padding."""
+    """An NHWC ``nnx.Conv`` with PyTorch's symmetric integer padding, accumulating in float32."""
     return nnx.Conv(in_features, out_features, (kernel, kernel), strides=(stride, stride),
+                    conv_general_dilated=f32_accumulating_conv,
                     padding=((padding, padding), (padding, padding)), rngs=rngs)

@@ -9,6 +9,8 @@ import jax
 import jax.numpy as jnp
 from flax import nnx
 
+from affgrasp_jax.models.precision import einsum
+
 from .config import MaskDecoderConfig
 from .layers import ConvTranspose2x2, Embedding, FeedForward, attention, conv, gelu, layer_norm, linear
 
@@ -30,10 +32,10 @@ class Attention(nnx.Module):
 
     def __call__(self, query: jax.Array, key: jax.Array, value: jax.Array) -> jax.Array:
         def heads(x: jax.Array) -> jax.Array:
-            return x.reshape(*x.shape[:2], self.num_heads, -1)
+            return x.reshape(*x.shape[:2], self.num_heads, -1).transpose(0, 2, 1, 3)
 
         out = attention(heads(self.q_proj(query)), heads(self.k_proj(key)), heads(self.v_proj(value)), self.scale)
-        return self.o_proj(out.reshape(*out.shape[:2], -1))
+        return self.o_proj(out.transpose(0, 2, 1, 3).reshape(*query.shape[:2], -1))
 
 
 class TwoWayAttentionBlock(nnx.Module):
@@ -139,7 +141,7 @@ class MaskDecoder(nnx.Module):
         up = gelu(self.upscale_conv2(up) + per_object(feat_s0))
         hyper_in = jnp.stack([mlp(mask_tokens_out[:, i]) for i, mlp in enumerate(self.output_hypernetworks_mlps)],
                              axis=1)
-        masks = jnp.einsum("nmc,nyxc->nmyx", hyper_in, up)
+        masks = einsum("nmc,nyxc->nmyx", hyper_in, up)
         masks = masks.reshape(b, p, *masks.shape[1:])
         iou_pred = self.iou_prediction_head(tokens_out[:, 1]).reshape(b, p, -1)
         object_score_logits = self.pred_obj_score_head(tokens_out[:, 0]).reshape(b, p, 1)
