@@ -168,6 +168,19 @@ def test_prefix_shared_group_equals_repeated_prompts(models, batch, sampled):
     assert (np.asarray(other.completion_ids) != np.asarray(shared.completion_ids)).any()
 
 
+def test_bfloat16_group_rollout_runs_and_agrees_with_float32(models, batch, tmp_path):
+    torch_model, _, _, _ = models
+    torch_model.save_pretrained(tmp_path)
+    half = Qwen2_5_VLForConditionalGeneration.from_pretrained(tmp_path, dtype="bfloat16")
+    graphdef, state = nnx.split(half)
+    engine = RolloutEngine(graphdef, half.config, dataclasses.replace(BASE, temperature=0.0, group_size=2))
+    out = run(engine, state, batch)
+    want = hf_generate(torch_model, batch, BASE.max_new_tokens, eos=[])
+    assert out.completion_ids.shape == (6, BASE.max_new_tokens) and np.isfinite(np.asarray(out.logprobs)).all()
+    # bfloat16 rounding may flip a near tie late in a row; the first tokens agree with float32 torch
+    np.testing.assert_array_equal(np.asarray(out.completion_ids)[::2, :2], want[:, :2])
+
+
 def test_compilations_bounded_by_buckets(models):
     _, ours, graphdef, state = models
     engine = RolloutEngine(graphdef, ours.config, dataclasses.replace(BASE, max_new_tokens=3, temperature=0.0))

@@ -108,7 +108,7 @@ class Attention(nnx.Module):
             prefix = cached.prefix
         q = q.reshape(b, t, self.num_kv, self.num_heads // self.num_kv, self.head_dim)
         out = grouped_attention(q, k.astype(x.dtype), v.astype(x.dtype), mask, self.head_dim**-0.5, prefix)
-        return self.o_proj(out.astype(x.dtype).reshape(b, t, -1)), new_cache
+        return self.o_proj(out.reshape(b, t, -1)), new_cache
 
 
 def grouped_attention(
@@ -119,13 +119,14 @@ def grouped_attention(
     ``mask`` (B, T, K). With a ``prefix`` every row also attends to its group's prefix: the scores
     of both parts share one softmax, so this equals attention over the concatenated keys, while
     the prefix is read once per group (the G rows' queries in one matmul). Scores and softmax in
-    float32; returns (B, T, kv, groups, D) in float32.
+    float32; the probability-value products in the value dtype (XLA:CPU runs a bfloat16 batched
+    dot with a float32 result only when it fuses it, and decode's small products it does not).
+    Returns (B, T, kv, groups, D) in the value dtype.
     """
     scores = jnp.einsum("btngd,bnsd->bngts", q, k, preferred_element_type=jnp.float32) * scale
     mask = mask[:, None, None]
     if prefix is None:
-        probs = masked_softmax(scores, mask, v.dtype)
-        return jnp.einsum("bngts,bnsd->btngd", probs, v, preferred_element_type=jnp.float32)
+        return jnp.einsum("bngts,bnsd->btngd", masked_softmax(scores, mask, v.dtype), v)
     group = prefix.group
     b, t, n, g, d = q.shape
     grouped = q.reshape(b // group, group, t, n, g, d)
@@ -137,9 +138,9 @@ def grouped_attention(
         jnp.concatenate([pscores, scores], axis=-1), jnp.concatenate([pmask, jnp.broadcast_to(mask, (b, 1, 1, t, mask.shape[-1]))], -1), v.dtype
     )
     pprobs = probs[..., :plen].reshape(b // group, group, n, g, t, plen)
-    out = jnp.einsum("bngts,bnsd->btngd", probs[..., plen:], v, preferred_element_type=jnp.float32)
-    shared = jnp.einsum("bGngtp,bnpd->bGtngd", pprobs, prefix.values.astype(v.dtype), preferred_element_type=jnp.float32)
-    return out + shared.reshape(out.shape)
+    out = jnp.einsum("bngts,bnsd->btngd", probs[..., plen:], v)
+    shared = jnp.einsum("bGngtp,bnpd->bGtngd", pprobs, prefix.values.astype(v.dtype))
+    return (out.astype(jnp.float32) + shared.reshape(out.shape).astype(jnp.float32)).astype(v.dtype)
 
 
 class DecoderLayer(nnx.Module):
