@@ -151,3 +151,13 @@ def test_real_tiny_preset_matches_transformers(tmp_path, full_forward):
         diff = float(np.abs(np.asarray(have) - getattr(expected, name).numpy()).max())
         print(f"real tiny preset {name}: max abs diff {diff:.2e}")
         assert diff <= TOLERANCE, name
+
+
+def test_bfloat16_forward_runs_close_to_float32(checkpoint, ours, full_forward, box_point_inputs):
+    half = Sam2Model.from_pretrained(checkpoint, dtype=jnp.bfloat16)
+    inputs = [jnp.asarray(box_point_inputs[0], jnp.bfloat16), *(jnp.asarray(x) for x in box_point_inputs[1:])]
+    got = full_forward(*nnx.split(half), *inputs)
+    want = full_forward(*nnx.split(ours), *(jnp.asarray(x) for x in box_point_inputs))
+    assert got[0].dtype == jnp.bfloat16
+    # bfloat16 keeps about 3 significant digits: the scores agree to a few hundredths
+    np.testing.assert_allclose(np.asarray(got[1], np.float32), np.asarray(want[1]), atol=0.05)
