@@ -404,7 +404,8 @@ EXAMPLES = {
   affgrasp train sam --preset tiny --out /tmp/sam_tiny          # random tiny SAM 2, synthetic data, seconds
   affgrasp train sam --out runs/sam model=ckpt/sam2.1-hiera-tiny lora.rank=16 steps=2000
   affgrasp train sam --out runs/sam model=ckpt/sam2.1-hiera-tiny data_root=/data/ragnet train_subset=graspnet_train eval_subset=graspnet_seen
-  affgrasp train sam --out runs/sam model=ckpt/sam2.1-hiera-tiny   # again: resumes from the newest checkpoint""",
+  affgrasp train sam --out runs/sam model=ckpt/sam2.1-hiera-tiny   # again: resumes from the newest checkpoint
+  affgrasp train sam --out runs/sam model=ckpt/sam2.1-hiera-tiny batch_size=8 mesh.data=4 mesh.fsdp=2   # 8 devices""",
     "quickstart": """examples:
   affgrasp quickstart
   affgrasp quickstart --preset tiny --out /tmp/quick metrics.convention=visionreasoner""",

@@ -5,14 +5,16 @@ inscribed point, as at inference), jittered by a few pixels so the model does no
 on exact corners; the target of a prompt is its part's mask. The loss is SAM 2's (focal + dice +
 IoU prediction + object score) on the mask logits upscaled to the input size. Only the LoRA
 adapters train (plus any ``nnx.Param`` matched by ``train_extra``); the frozen base is never
-updated. Held-out mask IoU (gIoU/cIoU of the OR-ed best masks, box + point prompts) is measured
-on ``eval_subset`` before and after; the trained model is exported as a Hugging Face folder with
-the adapters merged.
+updated. The batch is split over the run's device mesh (``mesh``: data x fsdp) and the trained
+state is sharded over its ``fsdp`` axis (``train.sharding``). Held-out mask IoU (gIoU/cIoU of the
+OR-ed best masks, box + point prompts) is measured on ``eval_subset`` before and after; the
+trained model is exported as a Hugging Face folder with the adapters merged.
 
 A run directory holds ``config.yaml``, ``metrics.jsonl``, ``curves.png``, ``eval.json``,
 ``checkpoints/`` (with the config the checkpoints belong to) and ``model/``. Calling
 ``train_sam`` again on the same directory with the same config resumes from the newest
-checkpoint and reaches the same numbers as an uninterrupted run.
+checkpoint and reaches the same numbers as an uninterrupted run (on another mesh: the same up to
+float rounding).
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from affgrasp_jax.models.sam2.processing import IMAGENET_MEAN, IMAGENET_STD
 from affgrasp_jax.models.sam2.prompt_encoder import NOT_A_POINT_LABEL
 from affgrasp_jax.train.checkpoint import Checkpointer
 from affgrasp_jax.train.loop import MetricsLog, StepTimer, plot_curves, progress, read_metrics
+from affgrasp_jax.train.sharding import MeshConfig, build_mesh, constrain_state, place_batch, place_state
 
 
 @dataclasses.dataclass(frozen=True)
@@ -76,7 +79,10 @@ class SamTrainConfig:
     ``model`` is a Hugging Face SAM 2 folder; empty builds ``model_preset`` from random weights
     (seeded by ``seed``). ``data_root`` is a data root in RAGNet's layout; empty generates the
     synthetic dataset ``synth`` under the run directory. ``train_extra`` is a regex of parameter
-    paths (``mask_decoder/iou_prediction_head/...``) trained fully besides the LoRA adapters.
+    paths (``mask_decoder/iou_prediction_head/...``) trained fully besides the LoRA adapters;
+    ``lora.rank=0`` with ``train_extra='^'`` trains every parameter (a full training, e.g. of a
+    base model to adapt later). ``mesh`` splits the batch over ``data`` x ``fsdp`` (``batch_size``
+    must divide by it) and shards the trained state over ``fsdp``; it may change on resume.
     """
 
     model: str = ""
@@ -103,6 +109,7 @@ class SamTrainConfig:
     keep_checkpoints: int = 3
     eval_batch_size: int = 4
     convention: Literal["ragnet", "visionreasoner"] = "ragnet"
+    mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)
 
 
 C.register_preset(SamTrainConfig, "hiera-tiny")(SamTrainConfig)
@@ -128,6 +135,9 @@ def check_config(cfg: SamTrainConfig) -> None:
         raise C.ConfigError(f"optim.learning_rate must be positive, got {cfg.optim.learning_rate}")
     if not 0 <= cfg.optim.warmup_steps < cfg.steps:
         raise C.ConfigError(f"optim.warmup_steps must be in [0, steps={cfg.steps}), got {cfg.optim.warmup_steps}")
+    if cfg.mesh.tensor != 1:
+        raise C.ConfigError(f"mesh.tensor must be 1 (SAM 2 training splits the batch over data and fsdp), "
+                            f"got {cfg.mesh.tensor}")
     if cfg.train_extra:
         try:
             re.compile(cfg.train_extra)
@@ -185,6 +195,18 @@ def make_optimizer(optim: OptimConfig, steps: int) -> tuple[optax.GradientTransf
     return tx, schedule
 
 
+def init_state(model: Sam2Model, cfg: SamTrainConfig,
+               mesh: jax.sharding.Mesh) -> tuple[nnx.GraphDef, nnx.State, nnx.State, optax.OptState]:
+    """``(graphdef, trainable, frozen, opt_state)`` of a fresh run of ``cfg``, placed on ``mesh``.
+
+    Also the restore target of a checkpoint: restored arrays take these shardings.
+    """
+    graphdef, trainable, frozen = split_trainable(model, cfg.train_extra)
+    tx, _ = make_optimizer(cfg.optim, cfg.steps)
+    trainable, frozen = place_state(trainable, mesh), place_state(frozen, mesh)
+    return graphdef, trainable, frozen, place_state(tx.init(trainable), mesh)
+
+
 # --------------------------------------------------------------------------------------------
 # The pure train step
 
@@ -221,10 +243,21 @@ def train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, loss_cf
 
 
 @functools.lru_cache(maxsize=4)
-def compiled_train_step(graphdef: nnx.GraphDef, optim: OptimConfig, steps: int, loss_cfg: LossConfig) -> Any:
-    """``train_step`` jitted for one model structure and optimizer (cached: one compile per process)."""
+def compiled_train_step(graphdef: nnx.GraphDef, optim: OptimConfig, steps: int, loss_cfg: LossConfig,
+                        mesh: jax.sharding.Mesh) -> Any:
+    """``train_step`` jitted for one model structure, optimizer and mesh (cached: one compile per process).
+
+    The inputs arrive placed (``place_state``, ``place_batch``); the new state is pinned to the
+    same layout, so every step, and a checkpoint restored onto that layout, reuses one executable.
+    """
     tx, _ = make_optimizer(optim, steps)
-    return jax.jit(functools.partial(train_step, graphdef, tx, loss_cfg))
+
+    def step(trainable: nnx.State, frozen: nnx.State, opt_state: optax.OptState,
+             batch: dict[str, jax.Array]) -> tuple[nnx.State, optax.OptState, dict[str, jax.Array]]:
+        trainable, opt_state, metrics = train_step(graphdef, tx, loss_cfg, trainable, frozen, opt_state, batch)
+        return constrain_state(trainable, mesh), constrain_state(opt_state, mesh), metrics
+
+    return jax.jit(step)
 
 
 # --------------------------------------------------------------------------------------------
@@ -357,7 +390,8 @@ def _check_resumable(cfg: SamTrainConfig, ckpt_dir: Path) -> None:
     """Writes the run's config beside its checkpoints, or checks a resumed run has the same one."""
     saved = ckpt_dir / "config.yaml"
     if saved.exists() and _has_checkpoints(ckpt_dir):
-        previous = C.from_dict(SamTrainConfig, C.load_file(saved))
+        # the mesh may change (another machine): checkpoints restore onto any layout
+        previous = dataclasses.replace(C.from_dict(SamTrainConfig, C.load_file(saved)), mesh=cfg.mesh)
         if previous != cfg:
             changed = sorted(k for k, v in C.to_dict(cfg).items() if C.to_dict(previous)[k] != v)
             raise C.ConfigError(f"{ckpt_dir} holds checkpoints of another config (differs in {', '.join(changed)}); "
@@ -373,6 +407,7 @@ def train_sam(cfg: SamTrainConfig, out: str | Path, *, stop_after: int | None = 
     would (no final evaluation or export); calling again resumes it.
     """
     check_config(cfg)
+    mesh = build_mesh(cfg.mesh, cfg.batch_size)
     out = Path(out)
     started = time.perf_counter()
     ckpt_dir = out / "checkpoints"
@@ -381,9 +416,9 @@ def train_sam(cfg: SamTrainConfig, out: str | Path, *, stop_after: int | None = 
     train_subset, eval_subset = open_subset(root, cfg.train_subset), open_subset(root, cfg.eval_subset)
 
     model = build_model(cfg)
-    graphdef, trainable, frozen = split_trainable(model, cfg.train_extra)
-    tx, schedule = make_optimizer(cfg.optim, cfg.steps)
-    opt_state = tx.init(trainable)
+    graphdef, trainable, frozen, opt_state = init_state(model, cfg, mesh)
+    print(f"mesh data={mesh.shape['data']} fsdp={mesh.shape['fsdp']} over {mesh.devices.size} device(s)")
+    _, schedule = make_optimizer(cfg.optim, cfg.steps)
     epochs = math.ceil(cfg.steps * cfg.batch_size / max(len(train_subset), 1)) + 1
     data_cfg = DataConfig(root=str(root), subset=cfg.train_subset, image_size=cfg.image_size,
                           batch_size=cfg.batch_size, shuffle=True, seed=cfg.seed, num_epochs=epochs,
@@ -406,13 +441,13 @@ def train_sam(cfg: SamTrainConfig, out: str | Path, *, stop_after: int | None = 
         print(f"held-out {cfg.eval_subset} before: gIoU {evals['before']['gIoU']:.4f}, cIoU {evals['before']['cIoU']:.4f}")
         log.truncate_after(start)
 
-        step_fn = compiled_train_step(graphdef, cfg.optim, cfg.steps, cfg.loss)
+        step_fn = compiled_train_step(graphdef, cfg.optim, cfg.steps, cfg.loss, mesh)
         timer = StepTimer()
         timer.tick()
         bar = progress(cfg.steps, start, desc="train sam")
         step = start
         for step in range(start + 1, cfg.steps + 1):
-            inputs = prepare_batch(next(batches), cfg, step)
+            inputs = place_batch(prepare_batch(next(batches), cfg, step), mesh)
             trainable, opt_state, metrics = step_fn(trainable, frozen, opt_state, inputs)
             jax.block_until_ready(metrics)
             seconds = timer.tick()
@@ -429,12 +464,13 @@ def train_sam(cfg: SamTrainConfig, out: str | Path, *, stop_after: int | None = 
         bar.close()
 
     mean_step = timer.mean()
-    report: dict[str, Any] = {"step": step, "steps": cfg.steps,
+    report: dict[str, Any] = {"step": step, "steps": cfg.steps, "mesh": dict(mesh.shape),
                               "mean_step_s": None if math.isnan(mean_step) else mean_step,
                               "trainable_parameters": sum(v.get_value().size for _, v in nnx.to_flat_state(trainable))}
     if step < cfg.steps:
         return report | {"stopped": True}
-    nnx.update(model, trainable)
+    # evaluation and export run on one device, as the "before" evaluation did (no recompile)
+    nnx.update(model, jax.device_put(trainable, jax.devices()[0]))
     evals["after"] = evaluate(model, eval_subset, cfg)
     eval_path.write_text(json.dumps(evals, indent=2) + "\n")
     records = read_metrics(log.path)

@@ -35,6 +35,9 @@ def full_run(cfg, tmp_path_factory):
     (["jitter.box=-1"], "jitter.box"),
     (["optim.warmup_steps=16"], "warmup_steps must be in"),
     (["train_extra=(unclosed"], "train_extra is not a regex"),
+    (["mesh.tensor=2"], "mesh.tensor must be 1"),
+    (["mesh.data=2"], "needs 2 devices, this process has 1"),
+    (["mesh.data=-1", "mesh.fsdp=-1"], "at most one mesh axis"),
 ])
 def test_bad_configs_are_named_before_anything_runs(overrides, message, tmp_path):
     cfg = C.resolve(SamTrainConfig, "tiny", overrides=overrides)
@@ -101,6 +104,16 @@ def test_only_adapters_train_unless_extra_parameters_are_named(cfg):
     assert extra and all(p[:2] == ("mask_decoder", "iou_prediction_head") for p in extra)
     with pytest.raises(C.ConfigError, match="matches no parameter"):
         split_trainable(model, "^no_such_module/")
+
+
+def test_rank_zero_with_train_extra_caret_trains_every_parameter(cfg):
+    full = dataclasses.replace(cfg, lora=dataclasses.replace(cfg.lora, rank=0), train_extra="^")
+    model = build_model(full)
+    _, trainable, frozen = split_trainable(model, full.train_extra)
+    params = _flat(nnx.state(model, nnx.Param))
+    assert [p for p, _ in _flat(trainable)] == [p for p, _ in params]
+    assert not any(isinstance(v, nnx.Param) for _, v in _flat(frozen))
+    assert {p[0] for p, _ in params} >= {"vision_encoder", "prompt_encoder", "mask_decoder"}
 
 
 def test_a_model_folder_is_loaded_and_gets_the_adapters(cfg, tmp_path):
