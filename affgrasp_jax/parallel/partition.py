@@ -18,10 +18,11 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 Rules = Sequence[tuple[str, P]]
 
-# Kernels are stored (in, out): column-parallel layers split "out" over tensor, row-parallel ones "in".
+# Kernels are stored (in, out): column-parallel layers split "out" over tensor, row-parallel ones "in";
+# the embedding and the LM head are (vocab, hidden), the vocabulary over tensor.
 QWEN2_5_VL_RULES: Rules = (
     (r"embed_tokens/weight$", P("tensor", "fsdp")),
-    (r"lm_head/kernel$", P("fsdp", "tensor")),
+    (r"lm_head/weight$", P("tensor", "fsdp")),
     (r"(q_proj|k_proj|v_proj|gate_proj|up_proj|qkv|fc1)/kernel$", P("fsdp", "tensor")),
     (r"(q_proj|k_proj|v_proj|gate_proj|up_proj|qkv|fc1)/bias$", P("tensor")),
     (r"(o_proj|down_proj|proj|fc2)/kernel$", P("tensor", "fsdp")),

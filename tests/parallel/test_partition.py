@@ -41,7 +41,7 @@ def test_make_mesh_axes_and_sizes():
         ("visual/blocks/0/attn/qkv/kernel", (32, 96), P("fsdp", "tensor")),
         ("visual/merger/fc2/kernel", (128, 32), P("tensor", "fsdp")),
         ("model/embed_tokens/weight", (128, 32), P("tensor", "fsdp")),
-        ("lm_head/kernel", (32, 128), P("fsdp", "tensor")),
+        ("lm_head/weight", (128, 32), P("tensor", "fsdp")),
         ("model/norm/weight", (32,), P()),
         ("model/layers/0/self_attn/q_proj/lora_a", (64, 8), P("fsdp", None)),
     ],

@@ -18,7 +18,6 @@ import numpy as np
 from flax import nnx, struct
 
 from .config import Qwen2_5_VLConfig
-from .layers import linear
 from .rope import get_rope_index
 from .text import KVCache, TextModel
 from .vision import VisionLayout, VisionTransformer, layout_as_arrays, vision_layout
@@ -76,6 +75,26 @@ def scatter_image_features(embeds: jax.Array, input_ids: jax.Array, features: ja
     return flat.reshape(embeds.shape)
 
 
+def vocab_logits(hidden: jax.Array, weight: jax.Array) -> jax.Array:
+    """Logits ``hidden @ weight.T`` for a ``(vocab, hidden)`` matrix, accumulated in float32, in ``hidden``'s dtype."""
+    return jnp.einsum("btd,vd->btv", hidden, weight.astype(hidden.dtype), preferred_element_type=jnp.float32).astype(hidden.dtype)
+
+
+class LMHead(nnx.Module):
+    """The untied output projection, ``weight`` ``(vocab, hidden)`` as the checkpoint stores it.
+
+    Kept in that layout (unlike ``nnx.Linear``'s ``(in, out)`` kernels) because a decode step's
+    few-row product with it runs about 1.5x faster on XLA:CPU than with the transposed matrix
+    (measured at 32 x 512 x 32k), and the LM head is the largest product of a decode step.
+    """
+
+    def __init__(self, hidden: int, vocab: int, *, param_dtype, rngs: nnx.Rngs) -> None:
+        self.weight = nnx.Param(nnx.initializers.normal(0.02)(rngs.params(), (vocab, hidden), param_dtype))
+
+    def __call__(self, hidden: jax.Array) -> jax.Array:
+        return vocab_logits(hidden, self.weight[...])
+
+
 class Qwen2_5_VLForConditionalGeneration(nnx.Module):
     """Qwen2.5-VL with the checkpoint's module tree: ``visual``, ``model`` (text), ``lm_head``."""
 
@@ -85,11 +104,7 @@ class Qwen2_5_VLForConditionalGeneration(nnx.Module):
         self.visual = VisionTransformer(config.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.model = TextModel(config.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs, remat=config.remat)
         t = config.text
-        self.lm_head = (
-            None
-            if config.tie_word_embeddings
-            else linear(t.hidden_size, t.vocab_size, bias=False, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-        )
+        self.lm_head = None if config.tie_word_embeddings else LMHead(t.hidden_size, t.vocab_size, param_dtype=param_dtype, rngs=rngs)
 
     def get_image_features(self, pixel_values: jax.Array, vision_layout: VisionLayout) -> jax.Array:
         """Merged image tokens (sum of t*h*w/4 over images, out_hidden_size), images in order."""
@@ -144,11 +159,7 @@ class Qwen2_5_VLForConditionalGeneration(nnx.Module):
         )
         if logits_to_keep:
             hidden = hidden[:, -logits_to_keep:]
-        if self.lm_head is None:
-            weight = self.model.embed_tokens.weight[...].astype(hidden.dtype)
-            logits = jnp.einsum("btd,vd->btv", hidden, weight, preferred_element_type=jnp.float32).astype(hidden.dtype)
-        else:
-            logits = self.lm_head(hidden)
+        logits = vocab_logits(hidden, self.model.embed_tokens.weight[...]) if self.lm_head is None else self.lm_head(hidden)
         return CausalLMOutput(logits=logits, hidden_states=all_hidden, cache=new_cache, rope_deltas=rope_deltas)
 
     @classmethod

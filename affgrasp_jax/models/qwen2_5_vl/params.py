@@ -48,7 +48,7 @@ NAME_MAP: tuple[tuple[str, str, str, tuple[str, ...]], ...] = (
     ("model.layers.{n}.self_attn.{m}.bias", "model/layers/{n}/self_attn/{m}/bias", "copy", ("q_proj", "k_proj", "v_proj")),
     ("model.layers.{n}.mlp.{m}.weight", "model/layers/{n}/mlp/{m}/kernel", "linear", ("gate_proj", "up_proj", "down_proj")),
     ("model.norm.weight", "model/norm/weight", "copy", ()),
-    ("lm_head.weight", "lm_head/kernel", "linear", ()),
+    ("lm_head.weight", "lm_head/weight", "copy", ()),
 )
 
 # transformers 5 names its modules model.language_model.* and model.visual.* in memory
@@ -152,7 +152,7 @@ def load_pretrained(
     for name in files:
         mapped = checkpoint_to_path(name)
         if mapped is None or mapped[0] not in expected:
-            if mapped is not None and mapped[0] == "lm_head/kernel" and config.tie_word_embeddings:
+            if mapped is not None and mapped[0] == "lm_head/weight" and config.tie_word_embeddings:
                 continue  # tied checkpoints may still carry the shared matrix twice
             unexpected.append(name)
         else:
