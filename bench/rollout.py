@@ -49,9 +49,9 @@ def memory_bandwidth() -> float:
 
 
 def matmul_rate(rows: int, dim: int, vocab: int, dtype: str) -> float:
-    """FLOP/s of a jitted (rows, dim) x (dim, vocab) matmul, the LM head of one decode step, best of several."""
-    x, w = jax.numpy.ones((rows, dim), dtype), jax.numpy.ones((dim, vocab), dtype)
-    run = jax.jit(lambda a, b: jax.numpy.dot(a, b, preferred_element_type=jax.numpy.float32))
+    """FLOP/s of a jitted (rows, dim) x (vocab, dim)^T matmul, the LM head of one decode step, best of several."""
+    x, w = jax.numpy.ones((rows, dim), dtype), jax.numpy.ones((vocab, dim), dtype)
+    run = jax.jit(lambda a, b: jax.numpy.einsum("rd,vd->rv", a, b, preferred_element_type=jax.numpy.float32))
     run(x, w).block_until_ready()
     best = float("inf")
     for _ in range(10):
