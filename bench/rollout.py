@@ -15,10 +15,15 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import os
 import statistics
 import sys
 import tempfile
 import time
+
+# A decode step is many small operations: on a CPU they run about 10 % faster without Eigen's
+# intra-op threading (the matmuls keep their own thread pool). An XLA_FLAGS already set is kept.
+os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 import jax
 import numpy as np
@@ -160,7 +165,7 @@ def main() -> None:
                 f"compilations_{name}": ours["compilations"],
             })
     figures.update(rows=PROMPTS * GROUP, new_tokens=NEW_TOKENS, torch_threads=torch.get_num_threads(), jax=jax.__version__,
-                   torch=torch.__version__, transformers=transformers.__version__)
+                   torch=torch.__version__, transformers=transformers.__version__, xla_flags=os.environ["XLA_FLAGS"])
     print(json.dumps(figures))
 
 
