@@ -4,8 +4,9 @@ GRPO draws G completions of every prompt. The vision tower and the prompt prefil
 prompt (B rows), and their KV cache stays one copy per prompt: the B*G decoding rows attend to
 their prompt's keys as a shared prefix (``KVCache.prefix``) and write their own tokens into a
 preallocated, donated cache of ``max_new_tokens`` slots per row. One ``lax.while_loop`` decodes
-every sample until all rows have stopped or the budget is spent. Prompts are left-padded to a few bucket lengths, so a run compiles
-one prefill and one decode program per bucket (counted and logged), not one per batch.
+every sample until all rows have stopped or the budget is spent. Prompts are left-padded to a few
+bucket lengths, so a run compiles one prefill and one decode program per bucket (counted and
+logged), not one per batch.
 
 Log-probabilities. ``Rollout.logprobs`` holds, for each sampled token, ``log softmax(logits / T)``
 of the full vocabulary at the sampler's temperature ``T`` (``T = 1`` for greedy decoding): the
@@ -151,9 +152,10 @@ def draw_from(weights: jax.Array, keys: jax.Array) -> jax.Array:
     tiny = float(np.finfo(np.float32).tiny)
     u = jax.vmap(lambda key: jax.random.uniform(key, (), jnp.float32, minval=tiny))(keys) * cdf[:, -1]
     chosen = jnp.minimum(jnp.sum(cdf < u[:, None], axis=-1), _last_positive(sums))
-    before = jnp.take_along_axis(cdf - sums, chosen[:, None], axis=-1)
+    exclusive = jnp.pad(cdf[:, :-1], ((0, 0), (1, 0)))  # exactly the previous block's cdf, below u
+    before = jnp.take_along_axis(exclusive, chosen[:, None], axis=-1)
     inside = jnp.take_along_axis(blocks, chosen[:, None, None], axis=1)[:, 0]
-    # the exclusive prefix is below u by the block choice; the last positive weight takes the rounding slack
+    # the last positive weight of the block takes the rounding slack at its end
     within = jnp.minimum(jnp.sum(before + jnp.cumsum(inside, axis=-1) < u[:, None], axis=-1), _last_positive(inside))
     return chosen * block + within
 
