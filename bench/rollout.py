@@ -4,9 +4,10 @@
 exactly 128 new tokens per sample (no stop tokens) at temperature 1 without truncation; float32 and
 bfloat16. Reports generated tokens per second, the prefill / decode split, and per decode step the
 memory-bound floor (bytes of weights + KV cache read per step / this machine's measured memory
-bandwidth) and the compute-bound floor (matmul FLOPs per step / this machine's measured rate for a
-matmul of the LM head's shape) next to the measured step time, and the ratio our engine would reach
-with every decode step at that compute floor (the ceiling this machine allows). transformers runs ``REF_NEW_TOKENS``
+bandwidth), the compute-bound floor (matmul FLOPs per step / this machine's measured rate for a
+matmul of the LM head's shape) and the matmul-loop floor (a jitted loop of just the step's matmuls
+with the model's weights: no attention, sampling or cache) next to the measured step time, and the
+ratios our engine would reach with every decode step at those floors. transformers runs ``REF_NEW_TOKENS``
 new tokens (lower it to fit a slow machine's time budget; its tokens/s is then over that many). The
 LAST line printed is one JSON object with the figures.
 """
@@ -66,6 +67,48 @@ def matmul_rate(rows: int, dim: int, vocab: int, dtype: str) -> float:
     return 2 * rows * dim * vocab / best
 
 
+def matmul_loop_step(state: nnx.State, cfg: Qwen2_5_VLConfig, rows: int, dtype: str, steps: int = 16) -> float:
+    """Seconds per step of a jitted loop of one decode step's matmuls alone, best of several.
+
+    Every decoder projection and the LM head run on (rows, hidden) activations with the model's
+    weights, layouts, dtype and float32 accumulation, chained as in the decoder (with a cheap
+    normalisation so the values stay finite). Attention, sampling and the cache are left out: a
+    decode step cannot be faster than this on this machine's matmuls.
+    """
+    flat = {path: var.get_value() for path, var in nnx.to_flat_state(state)}
+    names = (("self_attn", "q_proj"), ("self_attn", "k_proj"), ("self_attn", "v_proj"), ("self_attn", "o_proj"),
+             ("mlp", "gate_proj"), ("mlp", "up_proj"), ("mlp", "down_proj"))
+    layers = [{proj: flat[("model", "layers", i, part, proj, "kernel")] for part, proj in names}
+              for i in range(cfg.text.num_hidden_layers)]
+    head = flat[("lm_head", "weight")] if not cfg.tie_word_embeddings else flat[("model", "embed_tokens", "weight")]
+    jnp = jax.numpy
+
+    def dot(x, w):
+        return jnp.dot(x, w, preferred_element_type=jnp.float32).astype(x.dtype)
+
+    def norm(x):
+        return x * jax.lax.rsqrt(jnp.mean(jnp.square(x.astype(jnp.float32)), -1, keepdims=True) + 1e-6).astype(x.dtype)
+
+    def step(_, x):
+        for p in layers:
+            q, k, v = dot(norm(x), p["q_proj"]), dot(norm(x), p["k_proj"]), dot(norm(x), p["v_proj"])
+            x = x + dot(q, p["o_proj"]) + (1e-6 * (k.mean() + v.mean())).astype(x.dtype)
+            h = norm(x)
+            x = x + dot(jax.nn.silu(dot(h, p["gate_proj"])) * dot(h, p["up_proj"]), p["down_proj"])
+        logits = jnp.einsum("rd,vd->rv", norm(x), head, preferred_element_type=jnp.float32)
+        return x + (1e-6 * logits.max(-1, keepdims=True)).astype(x.dtype)
+
+    run = jax.jit(lambda x, layers, head: jax.lax.fori_loop(0, steps, step, x))
+    x = jnp.ones((rows, cfg.text.hidden_size), dtype)
+    run(x, layers, head).block_until_ready()
+    best = float("inf")
+    for _ in range(5):
+        start = time.perf_counter()
+        run(x, layers, head).block_until_ready()
+        best = min(best, time.perf_counter() - start)
+    return best / steps
+
+
 def decode_bytes_per_step(state: nnx.State, cfg: Qwen2_5_VLConfig, prompt_slots: int, own_slots: int) -> tuple[int, int]:
     """(weights, KV cache) bytes read by one decode step: the text decoder and LM head; the shared
     prompt cache (``prompt_slots`` = prompts x prompt length) and the rows' own slots (rows x new tokens)."""
@@ -108,6 +151,7 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> dict[st
     rate = matmul_rate(rows, model.config.text.hidden_size, model.config.text.vocab_size, dtype)
     return {"prefill_s": prefill, "decode_s": decode, "step_s": decode / (NEW_TOKENS - 1), "weights_bytes": weights,
             "cache_bytes": cache, "compute_floor_s": flops / rate, "gflop_s": rate / 1e9,
+            "matmul_loop_s": matmul_loop_step(state, model.config, rows, dtype),
             "tok_s": rows * NEW_TOKENS / (prefill + decode), "compilations": engine.num_compilations}
 
 
@@ -143,20 +187,23 @@ def main() -> None:
             ours = time_ours(folder, ours_dtype, inputs)
             ref_tok_s = time_reference(reference, torch_dtype, inputs, REF_NEW_TOKENS)
             floor = (ours["weights_bytes"] + ours["cache_bytes"]) / bandwidth
-            # the best ratio this machine allows: our prefill, then every step at the compute floor
-            best_tok_s = PROMPTS * GROUP * NEW_TOKENS / (ours["prefill_s"] + (NEW_TOKENS - 1) * ours["compute_floor_s"])
+            # the ratios with our prefill, then every step at the compute floor / at the matmul loop's time
+            at_step = lambda seconds: PROMPTS * GROUP * NEW_TOKENS / (ours["prefill_s"] + (NEW_TOKENS - 1) * seconds)
+            best_tok_s, loop_tok_s = at_step(ours["compute_floor_s"]), at_step(ours["matmul_loop_s"])
             print(
                 f"{name}: ours {ours['tok_s']:.0f} tok/s (prefill {ours['prefill_s'] * 1e3:.0f} ms, decode {ours['decode_s']:.2f} s,"
                 f" step {ours['step_s'] * 1e3:.1f} ms vs memory floor {floor * 1e3:.1f} ms for"
                 f" {ours['weights_bytes'] / 1e6:.0f} MB weights + {ours['cache_bytes'] / 1e6:.0f} MB KV cache,"
-                f" compute floor {ours['compute_floor_s'] * 1e3:.1f} ms at {ours['gflop_s']:.0f} GFLOP/s),"
+                f" compute floor {ours['compute_floor_s'] * 1e3:.1f} ms at {ours['gflop_s']:.0f} GFLOP/s,"
+                f" matmul loop {ours['matmul_loop_s'] * 1e3:.1f} ms),"
                 f" transformers {ref_tok_s:.0f} tok/s over {REF_NEW_TOKENS} new tokens, ratio {ours['tok_s'] / ref_tok_s:.2f}"
-                f" (at the compute floor: {best_tok_s / ref_tok_s:.2f})",
+                f" (at the compute floor: {best_tok_s / ref_tok_s:.2f}, at the matmul loop: {loop_tok_s / ref_tok_s:.2f})",
                 file=sys.stderr,
             )
             figures.update({
                 f"ours_{name}_tok_s": round(ours["tok_s"], 1), f"ref_{name}_tok_s": round(ref_tok_s, 1),
                 f"ratio_{name}": round(ours["tok_s"] / ref_tok_s, 2), f"ratio_at_compute_floor_{name}": round(best_tok_s / ref_tok_s, 2),
+                f"ratio_at_matmul_loop_{name}": round(loop_tok_s / ref_tok_s, 2), f"matmul_loop_{name}_ms": round(ours["matmul_loop_s"] * 1e3, 2),
                 f"ref_{name}_new_tokens": REF_NEW_TOKENS,
                 f"prefill_{name}_s": round(ours["prefill_s"], 4), f"decode_{name}_s": round(ours["decode_s"], 4),
                 f"step_{name}_ms": round(ours["step_s"] * 1e3, 2), f"floor_{name}_ms": round(floor * 1e3, 2),
