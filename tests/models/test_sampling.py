@@ -11,6 +11,7 @@ import pytest
 from flax import nnx
 
 from affgrasp_jax.config import ConfigError, preset
+from affgrasp_jax.models import lora
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs
 from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig, draw_from, truncate_logits
 
@@ -179,6 +180,34 @@ def test_bfloat16_group_rollout_runs_and_agrees_with_float32(models, batch, tmp_
     assert out.completion_ids.shape == (6, BASE.max_new_tokens) and np.isfinite(np.asarray(out.logprobs)).all()
     # bfloat16 rounding may flip a near tie late in a row; the first tokens agree with float32 torch
     np.testing.assert_array_equal(np.asarray(out.completion_ids)[::2, :2], want[:, :2])
+
+
+def test_lora_policy_rolls_out_from_its_split_state(models, batch, tmp_path):
+    """GRPO samples from (adapters, frozen base): equal to the merged model, and to the base with adapters zeroed."""
+    torch_model, ours, graphdef, state = models
+    torch_model.save_pretrained(tmp_path)
+    adapted = Qwen2_5_VLForConditionalGeneration.from_pretrained(tmp_path)
+    lora.apply_lora(adapted, r"^model/layers/.*(q_proj|v_proj|down_proj)$", rank=4, rngs=nnx.Rngs(1))
+    rng = np.random.RandomState(2)
+    for _, layer in lora.lora_layers(adapted):  # trained-looking adapters: B is no longer zero
+        layer.lora_b.set_value(jnp.asarray(rng.randn(*layer.lora_b.get_value().shape) * 0.5, jnp.float32))
+    lora_graphdef, adapters, rest = nnx.split(adapted, lora.LoRAParam, ...)
+    cfg = dataclasses.replace(BASE, temperature=1.0, group_size=2)
+    engine = RolloutEngine(lora_graphdef, adapted.config, cfg)
+    keys = engine.row_keys(jax.random.key(5), len(batch["input_ids"]))
+    policy = run(engine, (adapters, rest), batch, keys=keys)
+
+    base = run(RolloutEngine(graphdef, ours.config, cfg), state, batch, keys=keys)
+    reference = run(engine, (lora.without_adapters(adapters), rest), batch, keys=keys)
+    np.testing.assert_array_equal(np.asarray(reference.completion_ids), np.asarray(base.completion_ids))
+    np.testing.assert_allclose(np.asarray(reference.logprobs), np.asarray(base.logprobs), atol=1e-5)
+    assert (np.asarray(policy.completion_ids) != np.asarray(base.completion_ids)).any()  # the adapters do act
+
+    lora.merge(adapted)  # folds the adapters into the kernels the split state shares
+    merged_graphdef, merged = nnx.split(adapted)
+    folded = run(RolloutEngine(merged_graphdef, adapted.config, cfg), merged, batch, keys=keys)
+    np.testing.assert_array_equal(np.asarray(folded.completion_ids), np.asarray(policy.completion_ids))
+    np.testing.assert_allclose(np.asarray(folded.logprobs), np.asarray(policy.logprobs), atol=1e-4)
 
 
 def test_compilations_bounded_by_buckets(models):
