@@ -40,6 +40,7 @@ from benchlib import qwen_image_prompts, torch_qwen_inputs
 PROMPTS, TEXT_TOKENS, IMAGE_SIDE, GROUP, NEW_TOKENS = 4, 96, 224, 8, 128
 REF_NEW_TOKENS = 128
 REPEATS = 3
+REF_REPEATS = 2
 
 
 def memory_bandwidth() -> float:
@@ -156,7 +157,8 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> dict[st
 
 
 def time_reference(model, dtype, inputs: dict[str, np.ndarray], new_tokens: int) -> float:
-    """Generated tokens per second of transformers' sampling ``generate`` (one warm-up, then one timed run)."""
+    """Generated tokens per second of transformers' sampling ``generate``: one warm-up, then the best of
+    ``REF_REPEATS`` timed runs (its time swings by about 10 % from run to run on a small machine)."""
     model = model.to(dtype)
     args = torch_qwen_inputs(inputs, dtype, model.config.image_token_id)
 
@@ -170,7 +172,7 @@ def time_reference(model, dtype, inputs: dict[str, np.ndarray], new_tokens: int)
         return time.perf_counter() - start
 
     call(2)  # warm-up
-    return PROMPTS * GROUP * new_tokens / call(new_tokens)
+    return PROMPTS * GROUP * new_tokens / min(call(new_tokens) for _ in range(REF_REPEATS))
 
 
 def main() -> None:

@@ -204,8 +204,7 @@ def left_pad(input_ids: np.ndarray, attention_mask: np.ndarray, length: int, pad
     )
 
 
-# a layer's keys (rows, kv heads, slots, head dim) and values (rows, kv heads, head dim, slots): rows over
-# data/fsdp, kv heads over tensor
+# a layer's KV cache (rows, kv heads, slots, head dim): rows over data/fsdp, kv heads over tensor
 CACHE_SPEC = P(("data", "fsdp"), "tensor", None, None)
 
 

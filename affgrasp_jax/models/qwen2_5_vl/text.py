@@ -16,7 +16,7 @@ class SharedPrefix:
     """Keys and values of B prompts, each shared by ``group`` consecutive rows of a decode cache.
 
     A GRPO rollout decodes G samples of every prompt: the prompt's keys and values are kept once
-    per prompt (per layer in ``KVCache``'s layouts, B rows of ``prompt_len`` slots) instead of G times, so the cache
+    per prompt (per layer ``(B, kv_heads, prompt_len, head_dim)``) instead of G times, so the cache
     is smaller and every decode step reads the prompt part once per group. ``mask`` ``(B,
     prompt_len)`` is 1 on the prompt's real (not padding) tokens. ``layer(i)`` is layer i's view,
     with single arrays as ``keys`` and ``values``.
@@ -35,12 +35,9 @@ class SharedPrefix:
 class KVCache:
     """Keys and values of every layer and the next write slot.
 
-    One array per layer, keys ``(B, kv_heads, max_len, head_dim)`` and values ``(B, kv_heads,
-    head_dim, max_len)``: head-major, so that a decode step's attention reads each head as one
-    contiguous block; values slot-minor, because the probability x value product contracts the
-    slots and a CPU matmul otherwise copies the whole value cache transposed at every step; per
-    layer, so that writing a token updates that layer's arrays in place and reading them needs no
-    slice of an all-layer array.
+    One array per layer, ``(B, kv_heads, max_len, head_dim)``: head-major, so that a decode step's
+    attention reads each head's keys as one contiguous block, and per layer, so that writing a
+    token updates that layer's array in place and reading it needs no slice of an all-layer array.
     ``prefix``, when set, holds keys and values every row also attends to, before its own slots
     (the prompts of a group rollout).
     """
@@ -52,11 +49,10 @@ class KVCache:
 
     @classmethod
     def init(cls, cfg: TextConfig, batch: int, max_len: int, dtype=jnp.float32, prefix: SharedPrefix | None = None) -> "KVCache":
-        keys = (batch, cfg.num_key_value_heads, max_len, cfg.head_dim)
-        values = (batch, cfg.num_key_value_heads, cfg.head_dim, max_len)
+        shape = (batch, cfg.num_key_value_heads, max_len, cfg.head_dim)
         layers = range(cfg.num_hidden_layers)
         return cls(
-            keys=tuple(jnp.zeros(keys, dtype) for _ in layers), values=tuple(jnp.zeros(values, dtype) for _ in layers),
+            keys=tuple(jnp.zeros(shape, dtype) for _ in layers), values=tuple(jnp.zeros(shape, dtype) for _ in layers),
             index=jnp.zeros((), jnp.int32), prefix=prefix,
         )
 
@@ -101,12 +97,13 @@ class Attention(nnx.Module):
         b, t, _ = x.shape
         q = apply_rotary(self.q_proj(x).reshape(b, t, self.num_heads, self.head_dim), cos, sin)
         k = apply_rotary(self.k_proj(x).reshape(b, t, self.num_kv, self.head_dim), cos, sin).transpose(0, 2, 1, 3)
-        v = self.v_proj(x).reshape(b, t, self.num_kv, self.head_dim).transpose(0, 2, 3, 1)
+        v = self.v_proj(x).reshape(b, t, self.num_kv, self.head_dim).transpose(0, 2, 1, 3)
         new_cache = prefix = None
         if cached is not None:
             zero = jnp.zeros((), jnp.int32)
-            k = jax.lax.dynamic_update_slice(cached.keys, k.astype(cached.keys.dtype), (zero, zero, cached.slot, zero))
-            v = jax.lax.dynamic_update_slice(cached.values, v.astype(cached.values.dtype), (zero, zero, zero, cached.slot))
+            where = (zero, zero, cached.slot, zero)
+            k = jax.lax.dynamic_update_slice(cached.keys, k.astype(cached.keys.dtype), where)
+            v = jax.lax.dynamic_update_slice(cached.values, v.astype(cached.values.dtype), where)
             new_cache = (k, v)
             prefix = cached.prefix
         q = q.reshape(b, t, self.num_kv, self.num_heads // self.num_kv, self.head_dim)
@@ -117,19 +114,22 @@ class Attention(nnx.Module):
 def grouped_attention(
     q: jax.Array, k: jax.Array, v: jax.Array, mask: jax.Array, scale: float, prefix: SharedPrefix | None = None
 ) -> jax.Array:
-    """Softmax attention of GQA queries (B, T, kv, groups, D) over keys (B, kv, K, D) and values (B, kv, D, K).
+    """Softmax attention of GQA queries (B, T, kv, groups, D) over head-major keys/values (B, kv, K, D).
 
     ``mask`` (B, T, K). With a ``prefix`` every row also attends to its group's prefix: the scores
     of both parts share one softmax, so this equals attention over the concatenated keys, while
     the prefix is read once per group (the G rows' queries in one matmul). Scores and softmax in
     float32; the probability-value products in the value dtype (XLA:CPU runs a bfloat16 batched
     dot with a float32 result only when it fuses it, and decode's small products it does not).
-    Returns (B, T, kv, groups, D) in the value dtype.
+    The probability-value products yield their batch axes (rows, kv heads) first and the small
+    result is transposed after: asked for (B, T, kv, ...) directly, XLA:CPU copies the whole value
+    cache of every layer transposed at each decode step. Returns (B, T, kv, groups, D) in the
+    value dtype.
     """
     scores = jnp.einsum("btngd,bnsd->bngts", q, k, preferred_element_type=jnp.float32) * scale
     mask = mask[:, None, None]
     if prefix is None:
-        return jnp.einsum("bngts,bnds->btngd", masked_softmax(scores, mask, v.dtype), v)
+        return jnp.einsum("bngts,bnsd->bngtd", masked_softmax(scores, mask, v.dtype), v).transpose(0, 3, 1, 2, 4)
     group = prefix.group
     b, t, n, g, d = q.shape
     grouped = q.reshape(b // group, group, t, n, g, d)
@@ -141,9 +141,10 @@ def grouped_attention(
         jnp.concatenate([pscores, scores], axis=-1), jnp.concatenate([pmask, jnp.broadcast_to(mask, (b, 1, 1, t, mask.shape[-1]))], -1), v.dtype
     )
     pprobs = probs[..., :plen].reshape(b // group, group, n, g, t, plen)
-    out = jnp.einsum("bngts,bnds->btngd", probs[..., plen:], v)
-    shared = jnp.einsum("bGngtp,bndp->bGtngd", pprobs, prefix.values.astype(v.dtype))
-    return (out.astype(jnp.float32) + shared.reshape(out.shape).astype(jnp.float32)).astype(v.dtype)
+    out = jnp.einsum("bngts,bnsd->bngtd", probs[..., plen:], v).transpose(0, 3, 1, 2, 4)
+    shared = jnp.einsum("bGngtp,bnpd->bnGgtd", pprobs, prefix.values.astype(v.dtype)).transpose(0, 2, 4, 1, 3, 5)
+    out = out.astype(jnp.float32) + shared.reshape(out.shape).astype(jnp.float32)
+    return out.astype(v.dtype)
 
 
 class DecoderLayer(nnx.Module):

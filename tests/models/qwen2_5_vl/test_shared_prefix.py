@@ -13,8 +13,8 @@ def test_shared_prefix_equals_the_concatenated_keys():
     prompts, group, t, kv, groups, dim, plen, own = 3, 4, 2, 2, 3, 8, 5, 6
     rows = prompts * group
     q = jnp.asarray(rng.randn(rows, t, kv, groups, dim), jnp.float32)
-    k, v = jnp.asarray(rng.randn(rows, kv, own, dim), jnp.float32), jnp.asarray(rng.randn(rows, kv, dim, own), jnp.float32)
-    pk, pv = jnp.asarray(rng.randn(prompts, kv, plen, dim), jnp.float32), jnp.asarray(rng.randn(prompts, kv, dim, plen), jnp.float32)
+    k, v = (jnp.asarray(rng.randn(rows, kv, own, dim), jnp.float32) for _ in range(2))
+    pk, pv = (jnp.asarray(rng.randn(prompts, kv, plen, dim), jnp.float32) for _ in range(2))
     pmask = np.ones((prompts, plen), np.int32)
     pmask[0, :2] = 0  # a left-padded prompt
     mask = rng.rand(rows, t, own) < 0.7
@@ -25,7 +25,7 @@ def test_shared_prefix_equals_the_concatenated_keys():
     copied = lambda x: jnp.repeat(x, group, axis=0)
     full_mask = np.concatenate([np.broadcast_to(np.repeat(pmask, group, 0)[:, None] > 0, (rows, t, plen)), mask], -1)
     reference = grouped_attention(
-        q, jnp.concatenate([copied(pk), k], 2), jnp.concatenate([copied(pv), v], 3), jnp.asarray(full_mask), 0.3
+        q, jnp.concatenate([copied(pk), k], 2), jnp.concatenate([copied(pv), v], 2), jnp.asarray(full_mask), 0.3
     )
     assert shared.shape == (rows, t, kv, groups, dim)
     np.testing.assert_allclose(np.asarray(shared), np.asarray(reference), atol=1e-6)
