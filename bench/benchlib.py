@@ -1,4 +1,4 @@
-"""Pieces shared by the benchmark scripts: test helpers loaded by path, the machine, Qwen prompts."""
+"""Pieces shared by the benchmark scripts: test helpers loaded by path, the machine and devices, Qwen prompts."""
 
 from __future__ import annotations
 
@@ -38,6 +38,36 @@ def cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
+def torch_device() -> str:
+    """Where the reference runs: ``cuda`` when this torch build sees a GPU, else ``cpu``."""
+    import torch
+
+    return "cuda" if torch.cuda.is_available() else "cpu"
+
+
+def torch_sync(device: str) -> None:
+    """Waits for the reference's queued GPU work, so that a timer stops after it (no-op on the CPU)."""
+    import torch
+
+    if device == "cuda":
+        torch.cuda.synchronize()
+
+
+def device_figures(reference_device: str) -> dict[str, str]:
+    """The devices ours and the reference ran on, for the JSON line.
+
+    Warns when ours runs on an accelerator and the reference on the CPU (a torch build without
+    CUDA): the ratio then compares devices, not implementations.
+    """
+    import jax
+
+    ours = jax.devices()[0]
+    if ours.platform != "cpu" and reference_device == "cpu":
+        print(f"warning: ours runs on {ours.device_kind}, transformers on the CPU (this torch has no CUDA):"
+              " the ratio compares devices, not implementations", file=sys.stderr)
+    return {"jax_device": ours.device_kind, "torch_device": reference_device}
+
+
 def qwen_image_prompts(cfg, rows: int, text_tokens: int, image_side: int, seed: int = 0) -> dict[str, np.ndarray]:
     """``rows`` prompts of one ``image_side``-pixel square image and ``text_tokens`` random tokens.
 
@@ -59,13 +89,13 @@ def qwen_image_prompts(cfg, rows: int, text_tokens: int, image_side: int, seed: 
     }
 
 
-def torch_qwen_inputs(inputs: dict[str, np.ndarray], dtype, image_token_id: int) -> dict:
-    """The same prompts as transformers' Qwen2.5-VL takes them (``pixel_values`` in ``dtype``)."""
+def torch_qwen_inputs(inputs: dict[str, np.ndarray], dtype, image_token_id: int, device: str = "cpu") -> dict:
+    """The same prompts as transformers' Qwen2.5-VL takes them (``pixel_values`` in ``dtype``), on ``device``."""
     import torch
 
     return {
-        "input_ids": torch.tensor(inputs["input_ids"]),
-        "pixel_values": torch.tensor(inputs["pixel_values"]).to(dtype),
-        "image_grid_thw": torch.tensor(inputs["image_grid_thw"]),
-        "mm_token_type_ids": torch.tensor((inputs["input_ids"] == image_token_id).astype(np.int64)),
+        "input_ids": torch.tensor(inputs["input_ids"], device=device),
+        "pixel_values": torch.tensor(inputs["pixel_values"]).to(device=device, dtype=dtype),
+        "image_grid_thw": torch.tensor(inputs["image_grid_thw"], device=device),
+        "mm_token_type_ids": torch.tensor((inputs["input_ids"] == image_token_id).astype(np.int64), device=device),
     }

@@ -22,7 +22,7 @@ from flax import nnx
 
 from affgrasp_jax.config import preset
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs, to_hf_config
-from benchlib import qwen_image_prompts, torch_qwen_inputs
+from benchlib import device_figures, qwen_image_prompts, torch_device, torch_qwen_inputs, torch_sync
 
 ROWS, TEXT_TOKENS, IMAGE_SIDE, REPEATS = 4, 96, 224, 5
 
@@ -53,16 +53,18 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> tuple[f
     return seconds, np.asarray(run(state, args).astype(jnp.float32))
 
 
-def time_reference(model, dtype, inputs: dict[str, np.ndarray]) -> tuple[float, np.ndarray]:
-    model = model.to(dtype)
-    args = torch_qwen_inputs(inputs, dtype, model.config.image_token_id)
+def time_reference(model, dtype, inputs: dict[str, np.ndarray], device: str) -> tuple[float, np.ndarray]:
+    model = model.to(device=device, dtype=dtype)
+    args = torch_qwen_inputs(inputs, dtype, model.config.image_token_id, device)
 
     def call():
         with torch.no_grad():
-            return model(**args).logits
+            logits = model(**args).logits
+        torch_sync(device)
+        return logits
 
     seconds = median_time(call)
-    return seconds, call().float().numpy()
+    return seconds, call().float().cpu().numpy()
 
 
 def main() -> None:
@@ -70,12 +72,13 @@ def main() -> None:
     torch.manual_seed(0)
     reference = transformers.Qwen2_5_VLForConditionalGeneration(transformers.Qwen2_5_VLConfig(**to_hf_config(cfg))).eval()
     inputs = qwen_image_prompts(cfg, ROWS, TEXT_TOKENS, IMAGE_SIDE)
-    figures = {"bench": "forward"}
+    device = torch_device()
+    figures = {"bench": "forward", **device_figures(device)}
     with tempfile.TemporaryDirectory() as folder:
         reference.save_pretrained(folder)
         for name, ours_dtype, torch_dtype in (("f32", "float32", torch.float32), ("bf16", "bfloat16", torch.bfloat16)):
             ours_s, ours_logits = time_ours(folder, ours_dtype, inputs)
-            ref_s, ref_logits = time_reference(reference, torch_dtype, inputs)
+            ref_s, ref_logits = time_reference(reference, torch_dtype, inputs, device)
             diff = float(np.abs(ours_logits - ref_logits).max())
             print(f"{name}: ours {ours_s * 1e3:.1f} ms, transformers {ref_s * 1e3:.1f} ms, max abs logit diff {diff:.2e}", file=sys.stderr)
             figures.update({f"ours_{name}_s": round(ours_s, 4), f"ref_{name}_s": round(ref_s, 4),

@@ -35,7 +35,7 @@ from flax import nnx
 from affgrasp_jax.config import preset
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, to_hf_config
 from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig
-from benchlib import qwen_image_prompts, torch_qwen_inputs
+from benchlib import device_figures, qwen_image_prompts, torch_device, torch_qwen_inputs, torch_sync
 
 PROMPTS, TEXT_TOKENS, IMAGE_SIDE, GROUP, NEW_TOKENS = 4, 96, 224, 8, 128
 REF_NEW_TOKENS = 128
@@ -44,13 +44,24 @@ REF_REPEATS = 2
 
 
 def memory_bandwidth() -> float:
-    """Bytes per second of a large numpy copy (read + write), best of several."""
-    src = np.ones(64 << 20, np.float32)  # 256 MiB
-    dst = np.empty_like(src)
+    """Bytes per second (read + write) of a 256 MiB copy in the memory ours decodes from, best of several.
+
+    On the CPU a numpy copy (XLA:CPU's elementwise loops reach about a third of the bandwidth);
+    on an accelerator a jitted pass over an array in its memory.
+    """
+    if jax.devices()[0].platform == "cpu":
+        src = np.ones(64 << 20, np.float32)
+        dst = np.empty_like(src)
+        copy = lambda: np.copyto(dst, src)
+    else:
+        src = jax.numpy.ones(64 << 20, jax.numpy.float32)
+        run = jax.jit(lambda a: a + 1.0)
+        copy = lambda: run(src).block_until_ready()
+    copy()
     best = float("inf")
     for _ in range(5):
         start = time.perf_counter()
-        np.copyto(dst, src)
+        copy()
         best = min(best, time.perf_counter() - start)
     return 2 * src.nbytes / best
 
@@ -156,11 +167,11 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> dict[st
             "tok_s": rows * NEW_TOKENS / (prefill + decode), "compilations": engine.num_compilations}
 
 
-def time_reference(model, dtype, inputs: dict[str, np.ndarray], new_tokens: int) -> float:
+def time_reference(model, dtype, inputs: dict[str, np.ndarray], new_tokens: int, device: str) -> float:
     """Generated tokens per second of transformers' sampling ``generate``: one warm-up, then the best of
     ``REF_REPEATS`` timed runs (its time swings by about 10 % from run to run on a small machine)."""
-    model = model.to(dtype)
-    args = torch_qwen_inputs(inputs, dtype, model.config.image_token_id)
+    model = model.to(device=device, dtype=dtype)
+    args = torch_qwen_inputs(inputs, dtype, model.config.image_token_id, device)
 
     def call(tokens: int) -> float:
         torch.manual_seed(0)
@@ -168,6 +179,7 @@ def time_reference(model, dtype, inputs: dict[str, np.ndarray], new_tokens: int)
         with torch.no_grad():
             out = model.generate(**args, do_sample=True, temperature=1.0, top_k=0, top_p=1.0, num_return_sequences=GROUP,
                                  min_new_tokens=tokens, max_new_tokens=tokens, pad_token_id=0)
+        torch_sync(device)
         assert out.shape == (PROMPTS * GROUP, inputs["input_ids"].shape[1] + tokens)
         return time.perf_counter() - start
 
@@ -182,12 +194,13 @@ def main() -> None:
     inputs = qwen_image_prompts(cfg, PROMPTS, TEXT_TOKENS, IMAGE_SIDE)
     bandwidth = memory_bandwidth()
     print(f"memory bandwidth (numpy copy): {bandwidth / 1e9:.1f} GB/s", file=sys.stderr)
-    figures: dict[str, object] = {"bench": "rollout", "bandwidth_gb_s": round(bandwidth / 1e9, 2)}
+    device = torch_device()
+    figures: dict[str, object] = {"bench": "rollout", "bandwidth_gb_s": round(bandwidth / 1e9, 2), **device_figures(device)}
     with tempfile.TemporaryDirectory() as folder:
         reference.save_pretrained(folder)
         for name, ours_dtype, torch_dtype in (("f32", "float32", torch.float32), ("bf16", "bfloat16", torch.bfloat16)):
             ours = time_ours(folder, ours_dtype, inputs)
-            ref_tok_s = time_reference(reference, torch_dtype, inputs, REF_NEW_TOKENS)
+            ref_tok_s = time_reference(reference, torch_dtype, inputs, REF_NEW_TOKENS, device)
             floor = (ours["weights_bytes"] + ours["cache_bytes"]) / bandwidth
             # the ratios with our prefill, then every step at the compute floor / at the matmul loop's time
             at_step = lambda seconds: PROMPTS * GROUP * NEW_TOKENS / (ours["prefill_s"] + (NEW_TOKENS - 1) * seconds)

@@ -26,6 +26,7 @@ from affgrasp_jax.config import preset
 from affgrasp_jax.models.sam2 import Sam2Config, Sam2Model
 from affgrasp_jax.models.sam2.config import for_image_size
 from affgrasp_jax.models.sam2.params import transformers_model
+from benchlib import device_figures, torch_device, torch_sync
 
 BATCH, OBJECTS, IMAGE_SIZE, REPEATS = 4, 3, 512, 3
 
@@ -73,13 +74,14 @@ def ours_fn(model: Sam2Model, inputs: dict[str, np.ndarray], dtype):
     return lambda: jax.block_until_ready(forward(state, *args))
 
 
-def ref_fn(model, inputs: dict[str, np.ndarray], dtype):
-    args = {k: torch.from_numpy(v) for k, v in inputs.items()}
+def ref_fn(model, inputs: dict[str, np.ndarray], dtype, device: str):
+    args = {k: torch.from_numpy(v).to(device) for k, v in inputs.items()}
     args["pixel_values"] = args["pixel_values"].to(dtype)
 
     def run():
         with torch.inference_mode():
             out = model(**args, multimask_output=True)
+        torch_sync(device)
         return out.pred_masks, out.iou_scores, out.object_score_logits
 
     return run
@@ -89,16 +91,17 @@ def main() -> None:
     cfg = for_image_size(preset(Sam2Config, "tiny"), IMAGE_SIZE)
     inputs = prompts(np.random.RandomState(0))
     reference = transformers_model(cfg, seed=0)
-    figures = {"bench": "sam2", "image_size": IMAGE_SIZE, "batch": BATCH, "objects": OBJECTS}
+    device = torch_device()
+    figures = {"bench": "sam2", "image_size": IMAGE_SIZE, "batch": BATCH, "objects": OBJECTS, **device_figures(device)}
     with tempfile.TemporaryDirectory() as folder:
         reference.save_pretrained(folder)
         for tag, jdtype, tdtype in (("f32", jnp.float32, torch.float32), ("bf16", jnp.bfloat16, torch.bfloat16)):
             ours = Sam2Model.from_pretrained(folder, dtype=jdtype)
-            reference = reference.to(tdtype)
-            ours_run, ref_run = ours_fn(ours, inputs, jdtype), ref_fn(reference, inputs, tdtype)
+            reference = reference.to(device=device, dtype=tdtype)
+            ours_run, ref_run = ours_fn(ours, inputs, jdtype), ref_fn(reference, inputs, tdtype, device)
             got, want = ours_run(), ref_run()
             figures[f"max_abs_diff_masks_{tag}"] = float(
-                np.abs(np.asarray(got[0], np.float32) - want[0].float().numpy()).max())
+                np.abs(np.asarray(got[0], np.float32) - want[0].float().cpu().numpy()).max())
             ours_s, ref_s = best_times(ours_run, ref_run)
             figures[f"ours_{tag}_s"], figures[f"ref_{tag}_s"] = round(ours_s, 4), round(ref_s, 4)
             figures[f"ratio_{tag}"] = round(figures[f"ref_{tag}_s"] / figures[f"ours_{tag}_s"], 3)
