@@ -27,6 +27,7 @@ import time
 os.environ.setdefault("XLA_FLAGS", "--xla_cpu_multi_thread_eigen=false")
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import torch
 import transformers
@@ -43,6 +44,17 @@ REPEATS = 3
 REF_REPEATS = 2
 
 
+def best_seconds(fn, repeats: int = 5) -> float:
+    """The shortest of ``repeats`` timed calls of ``fn`` (which waits for its result), after one untimed call."""
+    fn()
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        best = min(best, time.perf_counter() - start)
+    return best
+
+
 def memory_bandwidth() -> float:
     """Bytes per second (read + write) of a 256 MiB copy in the memory ours decodes from, best of several.
 
@@ -54,29 +66,17 @@ def memory_bandwidth() -> float:
         dst = np.empty_like(src)
         copy = lambda: np.copyto(dst, src)
     else:
-        src = jax.numpy.ones(64 << 20, jax.numpy.float32)
+        src = jnp.ones(64 << 20, jnp.float32)
         run = jax.jit(lambda a: a + 1.0)
         copy = lambda: run(src).block_until_ready()
-    copy()
-    best = float("inf")
-    for _ in range(5):
-        start = time.perf_counter()
-        copy()
-        best = min(best, time.perf_counter() - start)
-    return 2 * src.nbytes / best
+    return 2 * src.nbytes / best_seconds(copy)
 
 
 def matmul_rate(rows: int, dim: int, vocab: int, dtype: str) -> float:
     """FLOP/s of a jitted (rows, dim) x (vocab, dim)^T matmul, the LM head of one decode step, best of several."""
-    x, w = jax.numpy.ones((rows, dim), dtype), jax.numpy.ones((vocab, dim), dtype)
-    run = jax.jit(lambda a, b: jax.numpy.einsum("rd,vd->rv", a, b, preferred_element_type=jax.numpy.float32))
-    run(x, w).block_until_ready()
-    best = float("inf")
-    for _ in range(10):
-        start = time.perf_counter()
-        run(x, w).block_until_ready()
-        best = min(best, time.perf_counter() - start)
-    return 2 * rows * dim * vocab / best
+    x, w = jnp.ones((rows, dim), dtype), jnp.ones((vocab, dim), dtype)
+    run = jax.jit(lambda a, b: jnp.einsum("rd,vd->rv", a, b, preferred_element_type=jnp.float32))
+    return 2 * rows * dim * vocab / best_seconds(lambda: run(x, w).block_until_ready(), 10)
 
 
 def matmul_loop_step(state: nnx.State, cfg: Qwen2_5_VLConfig, rows: int, dtype: str, steps: int = 16) -> float:
@@ -93,8 +93,6 @@ def matmul_loop_step(state: nnx.State, cfg: Qwen2_5_VLConfig, rows: int, dtype: 
     layers = [{proj: flat[("model", "layers", i, part, proj, "kernel")] for part, proj in names}
               for i in range(cfg.text.num_hidden_layers)]
     head = flat[("lm_head", "weight")] if not cfg.tie_word_embeddings else flat[("model", "embed_tokens", "weight")]
-    jnp = jax.numpy
-
     def dot(x, w):
         return jnp.dot(x, w, preferred_element_type=jnp.float32).astype(x.dtype)
 
@@ -103,7 +101,8 @@ def matmul_loop_step(state: nnx.State, cfg: Qwen2_5_VLConfig, rows: int, dtype: 
 
     def step(_, x):
         for p in layers:
-            q, k, v = dot(norm(x), p["q_proj"]), dot(norm(x), p["k_proj"]), dot(norm(x), p["v_proj"])
+            h = norm(x)
+            q, k, v = dot(h, p["q_proj"]), dot(h, p["k_proj"]), dot(h, p["v_proj"])
             x = x + dot(q, p["o_proj"]) + (1e-6 * (k.mean() + v.mean())).astype(x.dtype)
             h = norm(x)
             x = x + dot(jax.nn.silu(dot(h, p["gate_proj"])) * dot(h, p["up_proj"]), p["down_proj"])
@@ -112,13 +111,7 @@ def matmul_loop_step(state: nnx.State, cfg: Qwen2_5_VLConfig, rows: int, dtype: 
 
     run = jax.jit(lambda x, layers, head: jax.lax.fori_loop(0, steps, step, x))
     x = jnp.ones((rows, cfg.text.hidden_size), dtype)
-    run(x, layers, head).block_until_ready()
-    best = float("inf")
-    for _ in range(5):
-        start = time.perf_counter()
-        run(x, layers, head).block_until_ready()
-        best = min(best, time.perf_counter() - start)
-    return best / steps
+    return best_seconds(lambda: run(x, layers, head).block_until_ready()) / steps
 
 
 def decode_bytes_per_step(state: nnx.State, cfg: Qwen2_5_VLConfig, prompt_slots: int, own_slots: int) -> tuple[int, int]:
@@ -143,7 +136,7 @@ def time_ours(folder: str, dtype: str, inputs: dict[str, np.ndarray]) -> dict[st
     )
     engine = RolloutEngine(graphdef, model.config, sampler)
     prepared = engine.prepare(inputs["input_ids"], None, inputs["image_grid_thw"])
-    pixels = jax.numpy.asarray(inputs["pixel_values"], model.config.dtype)
+    pixels = jnp.asarray(inputs["pixel_values"], model.config.dtype)
     rows = PROMPTS * GROUP
 
     def once(seed: int) -> tuple[float, float]:
