@@ -35,7 +35,7 @@ from flax import nnx
 
 from affgrasp_jax.config import preset
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, to_hf_config
-from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig
+from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig
 from benchlib import device_figures, qwen_image_prompts, torch_device, torch_qwen_inputs, torch_sync
 
 PROMPTS, TEXT_TOKENS, IMAGE_SIDE, GROUP, NEW_TOKENS = 4, 96, 224, 8, 128

@@ -148,7 +148,7 @@ class QwenResponder:
         from flax import nnx
 
         from affgrasp_jax.models.qwen2_5_vl.processing import ImageProcessorConfig
-        from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig
+        from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig
 
         graphdef, self.state = nnx.split(model)
         sampler = dataclasses.replace(preset(SamplerConfig, "greedy"), max_new_tokens=config.max_new_tokens)

@@ -13,7 +13,7 @@ from flax import nnx
 from affgrasp_jax.config import ConfigError, preset
 from affgrasp_jax.models import lora
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs
-from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig, draw_from, truncate_logits
+from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig, draw_from, truncate_logits
 
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
@@ -271,6 +271,8 @@ def test_bad_inputs_are_clear_errors(models):
         engine.generate(state, np.ones((1, 49), np.int64))
     with pytest.raises(ValueError, match="row 1 is not left-padded"):
         engine.generate(state, np.ones((2, 4), np.int64), np.asarray([[1, 1, 1, 1], [1, 1, 1, 0]]))
+    with pytest.raises(ValueError, match="needs a PRNG key"):  # no silent fixed key when sampling
+        engine.generate(state, np.ones((2, 4), np.int64))
     with pytest.raises(ValueError, match="keys hold 3 rows"):
         engine.generate(state, np.ones((2, 4), np.int64), keys=jax.random.split(jax.random.key(0), 3))
     with pytest.raises(ConfigError, match="top_p"):

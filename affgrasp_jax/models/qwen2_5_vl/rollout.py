@@ -30,8 +30,12 @@ from flax import nnx, struct
 from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 
 from affgrasp_jax.config import ConfigError, register_preset
-from affgrasp_jax.models.qwen2_5_vl import KVCache, Qwen2_5_VLConfig, SharedPrefix, continuation_position_ids, forward, prepare_inputs
 from affgrasp_jax.parallel.partition import spec_for
+
+from .config import Qwen2_5_VLConfig
+from .modeling import forward, prepare_inputs
+from .rope import continuation_position_ids
+from .text import KVCache, SharedPrefix
 
 log = logging.getLogger(__name__)
 
@@ -368,14 +372,19 @@ class RolloutEngine:
         """G completions of each of the B (left-padded or unpadded) prompts; ``key`` or per-row ``keys`` (B*G,).
 
         Images follow ``prepare_inputs``: ``pixel_values`` of every image in order, ``image_grid_thw``
-        one row per image. A greedy config needs no key.
+        one row per image. A greedy config needs no key; sampling without one is an error.
         """
         states = (states,) if isinstance(states, nnx.State) else tuple(states)
         prepared = self.prepare(input_ids, attention_mask, image_grid_thw)
         b, s = prepared["input_ids"].shape
         rows = b * self.config.group_size
         if keys is None:
-            keys = self.row_keys(jax.random.key(0) if key is None else key, b)
+            if key is None:
+                if not self.config.greedy:
+                    # a fixed fallback key would draw the same samples at every training step
+                    raise ValueError(f"sampling at temperature {self.config.temperature} needs a PRNG key: pass key= or keys=")
+                key = jax.random.key(0)  # greedy decoding draws nothing from it
+            keys = self.row_keys(key, b)
         if keys.shape[0] != rows:
             raise ValueError(f"keys hold {keys.shape[0]} rows, the rollout needs B*G = {b} * {self.config.group_size} = {rows}")
         pixels = None if pixel_values is None else jnp.asarray(pixel_values, jnp.dtype(self.model_config.dtype))

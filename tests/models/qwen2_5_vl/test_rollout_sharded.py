@@ -16,7 +16,7 @@ SCRIPT = textwrap.dedent(
     from flax import nnx
     from affgrasp_jax.config import preset
     from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
-    from affgrasp_jax.models.sampling import RolloutEngine, SamplerConfig
+    from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig
     from affgrasp_jax.parallel.mesh import make_mesh
     from affgrasp_jax.parallel.partition import QWEN2_5_VL_RULES, shard_state
 
