@@ -207,7 +207,12 @@ def resolve(
     overrides: list[str] | tuple[str, ...] = (),
 ) -> T:
     """Preset, then file, then overrides: the resolved config of one run."""
-    cfg = preset(cls, preset_name)
+    return layer(preset(cls, preset_name), file, overrides)
+
+
+def layer(cfg: T, file: str | Path | None = None, overrides: list[str] | tuple[str, ...] = ()) -> T:
+    """``cfg`` with a JSON/YAML file's values, then ``key=value`` overrides, laid over it."""
+    cls = type(cfg)
     if file is not None:
         cfg = from_dict(cls, load_file(file), base=cfg)
     if overrides:

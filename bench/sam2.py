@@ -88,7 +88,7 @@ def ref_fn(model, inputs: dict[str, np.ndarray], dtype, device: str):
 
 
 def main() -> None:
-    cfg = for_image_size(preset(Sam2Config, "tiny"), IMAGE_SIZE)
+    cfg = for_image_size(preset(Sam2Config, "hiera-tiny"), IMAGE_SIZE)
     inputs = prompts(np.random.RandomState(0))
     reference = transformers_model(cfg, seed=0)
     device = torch_device()

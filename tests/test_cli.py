@@ -11,7 +11,9 @@ import numpy as np
 import pytest
 
 from affgrasp_jax import config as C
-from affgrasp_jax.cli import main
+from affgrasp_jax.cli import build_parser, main
+from affgrasp_jax.grasp_run import GraspRunConfig
+from affgrasp_jax.segmentation import SegmentConfig
 
 
 def test_help_lists_every_command(capsys):
@@ -34,6 +36,55 @@ def test_each_command_has_help_with_examples(argv, capsys):
 def test_console_script_runs():
     result = subprocess.run([sys.executable, "-m", "affgrasp_jax.cli", "--version"], capture_output=True, text=True)
     assert result.returncode == 0 and "affgrasp-jax" in result.stdout
+
+
+def _flags(parser):
+    """Every option of every (sub)command: {command path: {dest}}."""
+    import argparse
+
+    found = {}
+
+    def walk(p, path):
+        for action in p._actions:
+            if isinstance(action, argparse._SubParsersAction):
+                for name, sub in action.choices.items():
+                    walk(sub, (*path, name))
+            elif action.option_strings and path:
+                found.setdefault(path, set()).add(action.dest)
+
+    walk(parser, ())
+    return found
+
+
+def test_every_command_flag_is_a_known_config_flag():
+    """A new flag must be added here with the config field it sets (or be --out/--preset/--config)."""
+    outside = {"help", "out", "preset", "config"}
+    sets_config = {
+        ("data", "synth"): set(), ("data", "inspect"): {"root", "subset"},
+        ("data", "prompts"): {"root", "subset", "predictor"}, ("metrics",): {"pred", "root", "subset", "convention"},
+        ("grasp",): {"rgb", "depth", "depth_scale", "intrinsics", "extrinsics", "mask", "instruction", "model", "sam",
+                     "segment_preset", "candidates", "candidates_frame", "scene_class", "scene_seed"},
+        ("train", "sam"): set(), ("quickstart",): set(),
+    }
+    found = _flags(build_parser())
+    assert {path: dests - outside for path, dests in found.items() if dests - outside or path in sets_config} == sets_config
+
+
+def test_data_flags_land_in_the_saved_config(synth_root, tmp_path):
+    out = tmp_path / "p"
+    assert main(["data", "prompts", "--root", str(synth_root), "--subset", "synth_val_seen", "--predictor", "box",
+                 "--out", str(out)]) == 0
+    saved = C.load_file(out / "config.yaml")
+    assert (saved["data"]["root"], saved["data"]["subset"], saved["predictor"]) == (str(synth_root), "synth_val_seen", "box")
+    again = tmp_path / "again"
+    assert main(["data", "prompts", "--config", str(out / "config.yaml"), "--out", str(again)]) == 0
+    assert (again / "prompts.jsonl").read_text() == (out / "prompts.jsonl").read_text()
+    pred = tmp_path / "pred"
+    _copy_ground_truth(synth_root, "synth_val_seen", pred)
+    assert main(["metrics", "--pred", str(pred), "--root", str(synth_root), "--subset", "synth_val_seen",
+                 "--convention", "visionreasoner", "--out", str(tmp_path / "m")]) == 0
+    saved = C.load_file(tmp_path / "m" / "config.yaml")
+    assert (saved["pred_dir"], saved["metrics"]["convention"]) == (str(pred), "visionreasoner")
 
 
 def test_synth_writes_dataset_and_config(tmp_path, capsys):
@@ -136,6 +187,47 @@ def test_grasp_synthetic_default_then_the_same_scene_from_files(tmp_path):
     assert again["counts"] == report["counts"]
 
 
+def _candidates_of(report, path):
+    """The ranked grasps of a grasp.json as a graspnetAPI (N, 17) .npy file, world frame."""
+    rows = [[g["score"], g["width"], g["height"], g["depth"], *np.ravel(g["rotation"]), *g["translation"], -1]
+            for g in report["grasps"]]
+    np.save(path, np.asarray(rows, np.float64))
+    return path
+
+
+def test_grasp_runs_repeat_from_their_saved_config(tmp_path, capsys):
+    synthetic = tmp_path / "synthetic"
+    assert main(["grasp", "--preset", "fast", "--out", str(synthetic), "--scene-class", "pot", "--scene-seed", "3",
+                 "mode=affordancenet", "top_k=4"]) == 0
+    cfg = C.resolve(GraspRunConfig, file=synthetic / "config.yaml")
+    assert (cfg.scene_class, cfg.scene_seed, cfg.grasp.mode, cfg.grasp.top_k) == ("pot", 3, "affordancenet", 4)
+    assert cfg.grasp.num_seeds == C.preset(GraspRunConfig, "fast").grasp.num_seeds
+    again = tmp_path / "synthetic_again"
+    assert main(["grasp", "--config", str(synthetic / "config.yaml"), "--out", str(again)]) == 0
+    assert (again / "grasp.json").read_text() == (synthetic / "grasp.json").read_text()
+    assert (again / "scene_rgb.png").read_bytes() == (synthetic / "scene_rgb.png").read_bytes()
+
+    ranked = json.loads((synthetic / "grasp.json").read_text())
+    assert ranked["status"] == "ok" and len(ranked["grasps"]) >= 1
+    candidates = _candidates_of(ranked, tmp_path / "candidates.npy")
+    files = tmp_path / "files"
+    assert main(["grasp", "--out", str(files), "--depth", str(synthetic / "scene_depth.npy"),
+                 "--intrinsics", str(synthetic / "scene_K.json"), "--extrinsics", str(synthetic / "scene_E.json"),
+                 "--mask", str(synthetic / "scene_mask.png"), "--rgb", str(synthetic / "scene_rgb.png"),
+                 "--depth-scale", "1", "--candidates", str(candidates), "--candidates-frame", "world",
+                 "grasp.mode=paper"]) == 0
+    assert f"imported {len(ranked['grasps'])} candidates" in capsys.readouterr().out
+    saved = C.load_file(files / "config.yaml")
+    assert saved["depth"] == str(synthetic / "scene_depth.npy") and saved["candidates"] == str(candidates)
+    assert saved["candidates_frame"] == "world" and saved["grasp"]["depth_scale"] == 1.0
+    files_again = tmp_path / "files_again"
+    assert main(["grasp", "--config", str(files / "config.yaml"), "--out", str(files_again)]) == 0
+    report = json.loads((files_again / "grasp.json").read_text())
+    assert report == json.loads((files / "grasp.json").read_text())
+    assert report["mode"] == "paper" and report["counts"]["candidates"] == len(ranked["grasps"])
+    assert not (files_again / "scene_rgb.png").exists()  # a view from files renders no scene
+
+
 def test_grasp_empty_mask_and_bad_flags(tmp_path, capsys):
     synthetic = tmp_path / "synthetic"
     assert main(["grasp", "--preset", "fast", "--out", str(synthetic), "--scene-class", "can"]) == 0
@@ -145,9 +237,9 @@ def test_grasp_empty_mask_and_bad_flags(tmp_path, capsys):
     assert main(["grasp", "--preset", "fast", *files, "--mask", str(tmp_path / "empty.png")]) == 0
     assert json.loads((tmp_path / "empty" / "grasp.json").read_text())["status"] == "no_target"
     assert main(["grasp", "--mask", str(tmp_path / "empty.png"), "--out", str(tmp_path / "x")]) == 2
-    assert "--mask given without --depth" in capsys.readouterr().err
+    assert "mask (--mask) given without depth (--depth)" in capsys.readouterr().err
     assert main(["grasp", *files]) == 2
-    assert "--mask PNG" in capsys.readouterr().err
+    assert "a target: mask (--mask), a PNG of the part, or instruction" in capsys.readouterr().err
     assert main(["grasp", "--scene-class", "teapot", "--out", str(tmp_path / "x")]) == 2
     assert "unknown scene class 'teapot'" in capsys.readouterr().err
 
@@ -159,7 +251,7 @@ def tiny_segmenter_folders(tmp_path_factory):
     pytest.importorskip("transformers")
     from pathlib import Path
 
-    sys.path.insert(0, str(Path(__file__).parent / "eval"))
+    sys.path.insert(0, str(Path(__file__).parent))
     from tiny_segmenter import write_tiny_qwen, write_tiny_sam
 
     root = tmp_path_factory.mktemp("segmenter")
@@ -179,13 +271,17 @@ def test_grasp_from_an_instruction_with_random_checkpoints(tiny_segmenter_folder
     mask = cv2.imread(str(out / "segment_mask.png"), cv2.IMREAD_GRAYSCALE)
     assert mask.shape == (480, 640) and not mask.any()
     assert "segmentation failed" in capsys.readouterr().out
+    saved = C.load_file(out / "config.yaml")
+    assert (saved["instruction"], saved["model"], saved["sam"]) == ("grasp the mug by its handle", qwen, sam)
+    assert saved["segment"]["max_new_tokens"] == C.preset(SegmentConfig, "smoke").max_new_tokens
 
     scene = ["--depth", str(out / "scene_depth.npy"), "--intrinsics", str(out / "scene_K.json"), "--depth-scale", "1"]
     for argv, message in [
         (["--instruction", "x", "--model", qwen, "--sam", sam, "--mask", str(out / "scene_mask.png"), *scene], "alternatives"),
-        (["--instruction", "x", "--model", qwen], "--sam SAM2_DIR"),
-        (["--model", qwen, "--sam", sam], "only with --instruction"),
-        (["--instruction", "x", "--model", qwen, "--sam", sam, *scene], "pass --rgb with --depth"),
+        (["--instruction", "x", "--model", qwen], "sam (--sam), a SAM 2 checkpoint folder"),
+        (["--model", qwen, "--sam", sam], "used only with instruction (--instruction)"),
+        (["--instruction", "  ", "--model", qwen, "--sam", sam], "instruction (--instruction) is empty"),
+        (["--instruction", "x", "--model", qwen, "--sam", sam, *scene], "set rgb (--rgb) with depth"),
         (["--instruction", "x", "--model", str(tmp_path), "--sam", sam], "has no config.json"),
     ]:
         assert main(["grasp", "--out", str(tmp_path / "bad"), *argv]) == 2

@@ -103,3 +103,29 @@ def test_project_configs_resolve_and_round_trip(tmp_path):
     assert C.resolve(C.QuickstartConfig, file=C.save(quick, tmp_path / "q.yaml")) == quick
     with pytest.raises(C.ConfigError, match="metrics.convention"):
         C.resolve(C.QuickstartConfig, overrides=["metrics.convention=coco"])
+
+
+def test_layer_lays_a_file_and_overrides_over_any_base(tmp_path):
+    file = tmp_path / "run.yaml"
+    file.write_text("inner:\n  name: from-file\n")
+    base = Outer(steps=3, flag=True)
+    cfg = C.layer(base, file, ["inner.rate=0.125"])
+    assert cfg == Outer(steps=3, flag=True, inner=Inner(rate=0.125, name="from-file"))
+    assert C.layer(base) is base
+    assert C.resolve(Outer, "long", file) == C.layer(C.preset(Outer, "long"), file)
+
+
+def test_grasp_run_config_presets_and_round_trip(tmp_path):
+    from affgrasp_jax.grasp import GraspConfig
+    from affgrasp_jax.grasp_run import GraspRunConfig
+    from affgrasp_jax.segmentation import SegmentConfig
+
+    assert C.preset_names(GraspRunConfig) == C.preset_names(GraspConfig)
+    for name in ("default", *C.preset_names(GraspConfig)):
+        assert C.preset(GraspRunConfig, name) == GraspRunConfig(grasp=C.preset(GraspConfig, name))
+    cfg = C.layer(GraspRunConfig(segment=C.preset(SegmentConfig, "visionreasoner")),
+                  overrides=["depth=d.npy", "intrinsics=K.json", "mask=m.png", "candidates_frame=world",
+                             "grasp.grasp_depths=[0.01, 0.025]", "segment.max_new_tokens=64", "scene_seed=4"])
+    assert C.resolve(GraspRunConfig, file=C.save(cfg, tmp_path / "grasp.yaml")) == cfg
+    with pytest.raises(C.ConfigError, match="candidates_frame: 'robot' is not one of"):
+        C.layer(cfg, overrides=["candidates_frame=robot"])

@@ -1,1 +1,2 @@
-"""Evaluation: gIoU/cIoU metrics and the segmentation pipeline."""
+"""Evaluation: gIoU/cIoU metrics, the one subset -> masks -> IoU runner, folders of predicted
+masks, and the quickstart run that scores the box-fill baseline."""

@@ -15,18 +15,12 @@ all) counts as I = 0, U = |GT| under both.
 from __future__ import annotations
 
 import dataclasses
-import logging
 import math
-from collections.abc import Iterable
-from pathlib import Path
 from typing import Any
 
 import numpy as np
 
 from affgrasp_jax.data.prompts import as_mask
-from affgrasp_jax.data.sample import DataError, LoadedSample, read_label
-
-log = logging.getLogger(__name__)
 
 CONVENTIONS = ("ragnet", "visionreasoner")
 OVERALL = "overall"
@@ -174,32 +168,3 @@ class IoUAccumulator:
                 overall.add(totals)
             result[OVERALL] = self._entry(overall, [r.iou for r in self.records])
         return result
-
-
-def score_folder(
-    pred_dir: Path,
-    samples: Iterable[LoadedSample],
-    convention: str = "ragnet",
-    subset_name: str | None = None,
-) -> tuple[dict[str, dict[str, Any]], list[dict[str, Any]], list[str]]:
-    """Scores ``<pred_dir>/<sample_id>.png`` (foreground = value > 0) against each sample's mask.
-
-    ``subset_name`` groups every sample under one name; ``None`` uses each sample's own subset.
-    A missing or unreadable prediction is scored as a failed prediction and its sample id listed
-    in ``missing``. Returns ``(summary, records, missing)`` with records as dicts.
-    """
-    accumulator = IoUAccumulator(convention)
-    missing: list[str] = []
-    pred_dir = Path(pred_dir)
-    for loaded in samples:
-        sample_id = loaded.sample.sample_id
-        pred: np.ndarray | None
-        try:
-            pred = read_label(pred_dir / f"{sample_id}.png") > 0
-        except DataError as err:
-            log.warning("scoring %s as a failed prediction: %s", sample_id, err)
-            missing.append(sample_id)
-            pred = None
-        accumulator.add(sample_id, pred, loaded.mask, subset_name or loaded.sample.subset)
-    records = [dataclasses.asdict(r) for r in accumulator.records]
-    return accumulator.summary(), records, missing

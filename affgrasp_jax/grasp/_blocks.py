@@ -20,6 +20,8 @@ from typing import Callable
 import jax
 import numpy as np
 
+from affgrasp_jax.shapes import pow2_bucket
+
 BLOCK = 16  # grasps per block: small blocks keep each block's bounding box tight
 _PAIRS_PER_CALL = 1 << 20  # grasp-point pairs per kernel call (bounds the working set)
 _MORTON_BITS = 16
@@ -52,11 +54,6 @@ def _morton(cells: np.ndarray) -> np.ndarray:
         for axis in range(3):
             keys |= ((cells[:, axis] >> np.uint64(bit)) & np.uint64(1)) << np.uint64(3 * bit + axis)
     return keys
-
-
-def _bucket(n: int) -> int:
-    """The smallest power of two, at least 256, that holds ``n``."""
-    return max(256, 1 << (n - 1).bit_length())
 
 
 def block_reduce(
@@ -104,7 +101,7 @@ def block_reduce(
     feats_ext = np.concatenate([point_feats, np.zeros((1, point_feats.shape[1]))]).astype(np.float32)
 
     out = None
-    buckets = np.array([_bucket(int(s)) for s in sizes])
+    buckets = np.array([pow2_bucket(int(s), 256) for s in sizes])
     for size in np.unique(buckets):
         group = np.flatnonzero(buckets == size)
         rank = np.full(blocks, -1)

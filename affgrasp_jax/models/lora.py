@@ -1,30 +1,63 @@
-"""LoRA adapters for any Flax NNX model built from ``nnx.Linear`` layers.
+"""LoRA adapters for any Flax NNX model built from ``nnx.Linear`` layers, described by one ``LoraConfig``.
 
-``apply_lora(model, pattern, rank=8, alpha=16, dropout=0.0, rngs=...)`` replaces, in place, every
-``nnx.Linear`` whose path (``/``-joined, e.g. ``model/layers/3/self_attn/q_proj``) matches the regex
-``pattern`` (``re.search``) by a ``LoRALinear``: ``y = x W + b + dropout(x) A B * alpha / rank``.
-The wrapped layer keeps the same ``kernel``/``bias`` variables under the same names, so checkpoint
-name maps and partition rules are unchanged; ``A`` (in, rank, random) and ``B`` (rank, out, zeros)
-are ``LoRAParam`` variables, a type of their own (not an ``nnx.Param``), so
+``LoraConfig(rank, alpha, dropout, target)`` describes the adapters of either model (and is what a
+run config records): ``apply_lora(model, cfg, rngs=...)`` replaces, in place, every ``nnx.Linear``
+whose path (``/``-joined, e.g. ``model/layers/3/self_attn/q_proj``) matches the regex ``target``
+(``re.search``) by a ``LoRALinear``: ``y = x W + b + dropout(x) A B * alpha / rank``. Each model
+names its usual targets (``qwen2_5_vl.TEXT_LORA_TARGET``, ``sam2.lora_target(...)``). The wrapped
+layer keeps the same ``kernel``/``bias`` variables under the same names, so checkpoint name maps
+and partition rules are unchanged; ``A`` (in, rank, random) and ``B`` (rank, out, zeros) are
+``LoRAParam`` variables, a type of their own (not an ``nnx.Param``), so
 ``nnx.split(model, LoRAParam, ...)`` separates what trains from the frozen base and zero-initialised
 adapters leave the model's outputs unchanged.
 
+- ``trainable_filter`` / ``split_trainable``: what a trainer updates (the adapters, plus any
+  ``nnx.Param`` whose path matches a regex) and the frozen rest.
 - ``merge(model)`` / ``unmerge(model)``: fold the adapters into the kernels and back.
 - ``set_adapters_enabled(model, False)``: the base model's path (read when tracing).
 - ``without_adapters(state)``: the same state with every adapter zeroed, which gives the base
   model's outputs from the same compiled function (the GRPO reference policy, no weight copy).
-- ``merged_state(model)``: the ``nnx.Param`` state with adapters folded in (for export).
+- ``merged_state(model)``: every variable but the adapters, adapters folded in (for export).
 Dropout on the adapter input is active only in ``model.train()`` mode.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from typing import Any
 
 import jax
 import jax.numpy as jnp
 from flax import nnx
+
+from affgrasp_jax.config import ConfigError
+from affgrasp_jax.parallel.partition import path_name
+
+
+@dataclasses.dataclass(frozen=True)
+class LoraConfig:
+    """Adapters on every ``nnx.Linear`` whose path matches ``target``; ``rank`` 0 means none.
+
+    ``alpha / rank`` scales the adapter's output; ``dropout`` drops adapter inputs in training.
+    """
+
+    rank: int = 0
+    alpha: float = 16.0
+    dropout: float = 0.0
+    target: str = ""
+
+    def __post_init__(self) -> None:
+        if self.rank < 0:
+            raise ConfigError(f"lora.rank must be >= 0 (0: no adapters), got {self.rank}")
+        if not 0.0 <= self.dropout < 1.0:
+            raise ConfigError(f"lora.dropout must be in [0, 1), got {self.dropout}")
+        if self.rank and not self.target:
+            raise ConfigError("lora.target is empty: name the layers to adapt with a regex of their paths")
+        try:
+            re.compile(self.target)
+        except re.error as err:
+            raise ConfigError(f"lora.target {self.target!r} is not a regex: {err}") from err
 
 
 class LoRAParam(nnx.Variable):
@@ -74,10 +107,6 @@ class LoRALinear(nnx.Module):
         return y + self._dot(self._dot(h, self.lora_a.get_value()), self.lora_b.get_value()) * self.scaling
 
 
-def _path_name(path: tuple) -> str:
-    return "/".join(str(p) for p in path)
-
-
 def _child(parent: Any, key: Any) -> Any:
     return parent[key] if isinstance(key, int) else getattr(parent, key)
 
@@ -91,27 +120,55 @@ def _set_child(parent: Any, key: Any, value: Any) -> None:
 
 def lora_layers(model: nnx.Module) -> list[tuple[str, LoRALinear]]:
     """(path, layer) of every ``LoRALinear`` in ``model``."""
-    return [(_path_name(p), node) for p, node in nnx.iter_graph(model) if isinstance(node, LoRALinear)]
+    return [(path_name(p), node) for p, node in nnx.iter_graph(model) if isinstance(node, LoRALinear)]
 
 
-def apply_lora(
-    model: nnx.Module, pattern: str, *, rank: int = 8, alpha: float = 16.0, dropout: float = 0.0, rngs: nnx.Rngs
-) -> list[str]:
-    """Wraps every ``nnx.Linear`` whose path matches ``pattern``; returns the wrapped paths (error if none)."""
-    regex = re.compile(pattern)
+def apply_lora(model: nnx.Module, cfg: LoraConfig, *, rngs: nnx.Rngs) -> list[str]:
+    """Wraps every ``nnx.Linear`` whose path matches ``cfg.target``; returns the wrapped paths.
+
+    ``cfg.rank`` 0 wraps nothing; a target that matches no layer is a ``ConfigError``.
+    """
+    if not cfg.rank:
+        return []
+    regex = re.compile(cfg.target)
     targets = [
         path for path, node in nnx.iter_graph(model)
-        if type(node) is nnx.Linear and path and regex.search(_path_name(path))
+        if type(node) is nnx.Linear and path and regex.search(path_name(path))
     ]
     if not targets:
-        raise ValueError(f"LoRA pattern {pattern!r} matches no nnx.Linear layer of {type(model).__name__}")
+        raise ConfigError(f"lora.target {cfg.target!r} matches no nnx.Linear layer of {type(model).__name__}")
     for path in targets:
         parent = model
         for key in path[:-1]:
             parent = _child(parent, key)
         base = _child(parent, path[-1])
-        _set_child(parent, path[-1], LoRALinear(base, rank=rank, alpha=alpha, dropout=dropout, rngs=rngs))
-    return [_path_name(p) for p in targets]
+        _set_child(parent, path[-1], LoRALinear(base, rank=cfg.rank, alpha=cfg.alpha, dropout=cfg.dropout, rngs=rngs))
+    return [path_name(p) for p in targets]
+
+
+def trainable_filter(train_extra: str = "") -> Any:
+    """The nnx filter of what trains: every ``LoRAParam``, plus ``nnx.Param`` paths matching ``train_extra``."""
+    if not train_extra:
+        return LoRAParam
+    regex = re.compile(train_extra)
+
+    def extra(path: tuple, value: Any) -> bool:
+        return isinstance(value, nnx.Param) and bool(regex.search(path_name(path)))
+
+    return nnx.Any(LoRAParam, extra)
+
+
+def split_trainable(model: nnx.Module, train_extra: str = "") -> tuple[nnx.GraphDef, nnx.State, nnx.State]:
+    """``(graphdef, trainable, frozen)`` of ``model``; ``ConfigError`` when nothing (or no extra) would train."""
+    graphdef, trainable, frozen = nnx.split(model, trainable_filter(train_extra), ...)
+    count = len(nnx.to_flat_state(trainable))
+    adapters = 2 * len(lora_layers(model))
+    if not count:
+        raise ConfigError(f"no parameter is trainable (the model has no LoRA adapters and train_extra "
+                          f"{train_extra!r} matches nothing)")
+    if train_extra and count == adapters:
+        raise ConfigError(f"train_extra {train_extra!r} matches no parameter path")
+    return graphdef, trainable, frozen
 
 
 def merge(model: nnx.Module) -> None:
@@ -146,10 +203,11 @@ def without_adapters(state: nnx.State) -> nnx.State:
 
 
 def merged_state(model: nnx.Module) -> nnx.State:
-    """The model's ``nnx.Param`` state with unmerged adapters folded into their kernels (model unchanged)."""
+    """Every variable of ``model`` except the adapters, unmerged adapters folded into their kernels
+    (the model is unchanged): the tensors of an exported checkpoint."""
     deltas = {path + "/kernel": layer.delta() for path, layer in lora_layers(model) if not layer.merged}
     flat = [
-        (path, var.replace(var.get_value() + deltas[_path_name(path)]) if _path_name(path) in deltas else var)
-        for path, var in nnx.to_flat_state(nnx.state(model, nnx.Param))
+        (path, var.replace(var.get_value() + deltas[path_name(path)]) if path_name(path) in deltas else var)
+        for path, var in nnx.to_flat_state(nnx.state(model, nnx.Not(LoRAParam)))
     ]
     return nnx.from_flat_state(flat)

@@ -1,1 +1,1 @@
-"""Device meshes, partition rules and multi-host start-up."""
+"""Device meshes (axes ``data``, ``fsdp``, ``tensor``) and partition rules by parameter name."""

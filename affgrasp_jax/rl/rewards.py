@@ -17,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 from typing import Any, Literal, Sequence
 
+import chex
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -24,6 +25,7 @@ import numpy as np
 from affgrasp_jax.config import ConfigError, register_preset
 from affgrasp_jax.config import preset as _preset
 from affgrasp_jax.rl.assignment import linear_sum_assignment
+from affgrasp_jax.shapes import pow2_bucket
 from affgrasp_jax.rl.parsing import ParsedResponses, TargetArrays, encode_targets, parse_responses
 
 COMPONENTS = ("thinking_format", "answer_format", "accuracy", "non_repeat", "affordance")
@@ -223,11 +225,6 @@ reward_components_jit = jax.jit(reward_components, static_argnames="cfg")
 # The Python entry point.
 
 
-def _bucket(n: int, smallest: int = _MIN_BUCKET) -> int:
-    """The power of two >= ``n``, at least ``smallest``."""
-    return max(smallest, 1 << max(n - 1, 0).bit_length())
-
-
 def _rows(x: np.ndarray, start: int, stop: int, rows: int, fill: float, width: int | None = None
           ) -> np.ndarray:
     """Rows ``start:stop`` of ``x`` (and its first ``width`` columns), padded to ``rows`` rows."""
@@ -298,18 +295,24 @@ def score(
 def score_parsed(
     parsed: ParsedResponses, targets: TargetArrays, image_sizes: np.ndarray, cfg: RewardConfig
 ) -> dict[str, np.ndarray]:
-    """The jitted part of ``score``: pads to bucket sizes, runs, returns ``[B]`` NumPy arrays."""
+    """The jitted part of ``score``: pads to bucket sizes, runs, returns ``[B]`` NumPy arrays.
+
+    ``parsed``, ``targets`` and ``image_sizes`` (B, 2) must share their batch axis (checked here,
+    before padding could hide a mismatch).
+    """
     n = parsed.thinking_ok.shape[0]
+    chex.assert_equal_shape_prefix([*parsed, *targets, image_sizes], prefix_len=1)
+    chex.assert_shape(image_sizes, (n, 2))
     # Slots past the longest answer, target and sentence list are empty: cutting them changes
     # nothing but the work.
     longest = max(int(parsed.item_count.max(initial=0)), int(targets.valid.sum(-1).max(initial=0)))
-    items = min(_bucket(longest, _MIN_ITEMS), parsed.item_counted.shape[1])
+    items = min(pow2_bucket(longest, _MIN_ITEMS), parsed.item_counted.shape[1])
     sentences = int((parsed.sentence_ids >= 0).sum(-1).max(initial=0))
-    sentences = min(_bucket(sentences, _MIN_SENTENCES), parsed.sentence_ids.shape[1])
+    sentences = min(pow2_bucket(sentences, _MIN_SENTENCES), parsed.sentence_ids.shape[1])
     chunks = []
     for start in range(0, max(n, 1), _MAX_BUCKET):
         stop = min(start + _MAX_BUCKET, n)
-        rows = _bucket(stop - start)
+        rows = pow2_bucket(stop - start, _MIN_BUCKET)
         out = reward_components_jit(
             _chunk(parsed, start, stop, rows, items, sentences),
             _chunk(targets, start, stop, rows, items, sentences),

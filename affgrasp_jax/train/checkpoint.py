@@ -1,8 +1,8 @@
 """Training checkpoints with orbax: trainable state, optimizer state, data-iterator state and step.
 
 One checkpoint is one orbax step folder holding two items: ``state`` (any pytree of arrays,
-typically the trainable parameters and the optimizer state) and ``data`` (the JSON state of the
-grain iterator). Orbax writes a step into a temporary folder and renames it only once every item
+typically the trainable parameters and the optimizer state) and ``data`` (JSON: the run loop
+puts the grain iterator's state and its own counters there). Orbax writes a step into a temporary folder and renames it only once every item
 is complete, so a run killed mid-save leaves the previous checkpoints as they were and the
 half-written one is never listed. The newest ``keep`` checkpoints are kept.
 """
@@ -16,6 +16,12 @@ import jax
 import orbax.checkpoint as ocp
 
 from affgrasp_jax.errors import CheckpointError
+
+
+def has_checkpoints(directory: str | Path) -> bool:
+    """Whether ``directory`` holds a finished checkpoint (orbax names each step's folder by its number)."""
+    directory = Path(directory)
+    return directory.is_dir() and any(p.is_dir() and p.name.isdigit() for p in directory.iterdir())
 
 
 class Checkpointer:

@@ -1,108 +1,162 @@
-"""Small pieces shared by the trainers: a JSONL metrics log, a progress bar, a step timer, a plot.
+"""The run loop every trainer calls with its jitted step, its batches and its state.
 
-The metrics log is appended to and flushed line by line, so a run that is stopped keeps every
-record written so far, and a resumed run continues the same file (records past the restored step
-are dropped first, so no step appears twice).
+``run_loop`` owns what is the same for every trainer: resuming from the newest checkpoint (state
+and data-iterator position), the steps, the metrics log (``metrics.jsonl``), the progress bar,
+periodic evaluation, checkpoints (``checkpoints/``) and stopping. What a step computes is the
+trainer's: ``step_fn(state, batch) -> (state, metrics)``, where ``metrics`` holds at least
+``loss`` and ``skipped`` (1.0 when the step dropped a non-finite update and returned the state it
+was given: ``optim.guarded_update``).
+
+Non-finite steps: each one is logged as a warning and counted (``skipped_steps`` in the metrics
+log and the report, kept across resumes). A checkpoint that falls due on a skipped step is not
+written, so the newest checkpoint always follows a step whose update was applied, and
+``max_nonfinite`` skipped steps in a row end the run with ``TrainingError``, leaving that
+checkpoint to resume from once the cause (a broken sample, a too-high learning rate) is gone.
+
+Order within a step: update, log record, periodic evaluation, checkpoint, ``stop_after``. A
+checkpoint therefore means "everything of this step is done", so a resumed run neither repeats nor
+loses an evaluation. The evaluation at the end runs after the last checkpoint, and again each time
+a finished run is started (it then runs no step).
 """
 
 from __future__ import annotations
 
-import json
+import dataclasses
+import logging
 import math
-import time
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Protocol, Sequence
 
-from tqdm.auto import tqdm
+import jax
+import optax
 
+from affgrasp_jax import config as C
+from affgrasp_jax.errors import InputError
+from affgrasp_jax.train.checkpoint import Checkpointer
+from affgrasp_jax.train.metrics import MetricsLog, StepTimer, progress
 
-class MetricsLog:
-    """Appends one JSON object per line to ``path``; ``truncate_after(step)`` prepares a resume."""
+log = logging.getLogger(__name__)
 
-    def __init__(self, path: str | Path):
-        self.path = Path(path)
-        self.path.parent.mkdir(parents=True, exist_ok=True)
+METRICS_FILE = "metrics.jsonl"
+CHECKPOINT_DIR = "checkpoints"
 
-    def truncate_after(self, step: int) -> None:
-        """Keeps only the records whose ``step`` is at most ``step`` (those of the restored run)."""
-        kept = [r for r in read_metrics(self.path) if r.get("step", 0) <= step]
-        self.path.write_text("".join(json.dumps(r) + "\n" for r in kept))
-
-    def write(self, record: dict[str, Any]) -> None:
-        """Appends ``record`` (floats of arrays are converted) and flushes it to disk."""
-        plain = {key: _plain(value) for key, value in record.items()}
-        with self.path.open("a") as f:
-            f.write(json.dumps(plain) + "\n")
+StepFn = Callable[[Any, Any], tuple[Any, dict[str, jax.Array]]]
 
 
-def _plain(value: Any) -> Any:
-    if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
-        return value.item()
-    return value
+class TrainingError(InputError):
+    """A run that cannot go on (its loss or gradient stays non-finite); the message names the last good checkpoint."""
 
 
-def read_metrics(path: str | Path) -> list[dict[str, Any]]:
-    """The records of a metrics log (``[]`` when it does not exist yet)."""
-    path = Path(path)
-    if not path.exists():
-        return []
-    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+class Batches(Protocol):
+    """An iterator whose position can be saved and restored (a grain ``DatasetIterator``)."""
+
+    def __next__(self) -> Any: ...
+
+    def get_state(self) -> dict[str, Any]: ...
+
+    def set_state(self, state: dict[str, Any]) -> None: ...
 
 
-def progress(total: int, initial: int = 0, desc: str = "train") -> tqdm:
-    """A tqdm bar over ``total`` steps starting at ``initial`` (a resumed run starts part-way)."""
-    return tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True, leave=True)
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """How long a run is and how often it logs, evaluates (0: only at the end) and checkpoints.
 
-
-class StepTimer:
-    """Seconds per step, excluding the first measured step of a process (it includes compiling)."""
-
-    def __init__(self) -> None:
-        self._last: float | None = None
-        self.times: list[float] = []
-
-    def tick(self) -> float:
-        """Marks the end of a step; returns its duration (``nan`` for the first mark)."""
-        now = time.perf_counter()
-        elapsed = math.nan if self._last is None else now - self._last
-        self._last = now
-        if not math.isnan(elapsed):
-            self.times.append(elapsed)
-        return elapsed
-
-    def mean(self, skip_first: bool = True) -> float:
-        """Mean step time, leaving out the compile step when ``skip_first`` and more are known."""
-        times = self.times[1:] if skip_first and len(self.times) > 1 else self.times
-        return sum(times) / len(times) if times else math.nan
-
-
-def plot_curves(records: Iterable[dict[str, Any]], path: str | Path, keys: Sequence[str],
-                title: str = "") -> Path:
-    """One panel per key of ``keys`` against ``step`` (keys absent from every record are skipped).
-
-    Uses matplotlib's Agg backend, so it works without a display.
+    ``max_nonfinite`` skipped (non-finite) steps in a row stop the run.
     """
-    import matplotlib
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    steps: int
+    log_every: int = 10
+    checkpoint_every: int = 100
+    keep_checkpoints: int = 3
+    eval_every: int = 0
+    max_nonfinite: int = 5
 
-    records = list(records)
-    present = [k for k in keys if any(k in r for r in records)]
-    if not present:
-        raise ValueError(f"no record holds any of {', '.join(keys)}: nothing to plot")
-    fig, axes = plt.subplots(1, len(present), figsize=(4.5 * len(present), 3.5), squeeze=False)
-    for ax, key in zip(axes[0], present):
-        points = [(r["step"], r[key]) for r in records if key in r and "step" in r]
-        ax.plot([p[0] for p in points], [p[1] for p in points], marker="o" if len(points) < 30 else None)
-        ax.set_xlabel("step")
-        ax.set_title(key)
-        ax.grid(alpha=0.3)
-    if title:
-        fig.suptitle(title)
-    fig.tight_layout()
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path, dpi=100)
-    plt.close(fig)
-    return path
+
+def check_loop(cfg: LoopConfig) -> None:
+    """Raises ``ConfigError`` naming the first field of ``cfg`` that cannot work."""
+    for name in ("steps", "log_every", "checkpoint_every", "keep_checkpoints", "max_nonfinite"):
+        if getattr(cfg, name) < 1:
+            raise C.ConfigError(f"{name} must be at least 1, got {getattr(cfg, name)}")
+    if cfg.eval_every < 0:
+        raise C.ConfigError(f"eval_every must be >= 0 (0: evaluate at the end only), got {cfg.eval_every}")
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopResult:
+    """Where a run ended: its ``state``, last ``step``, whether ``stop_after`` ``stopped`` it before
+    the end, how many updates were skipped in all, and the mean step time (``None`` when unknown)."""
+
+    state: Any
+    step: int
+    stopped: bool
+    skipped_steps: int
+    mean_step_s: float | None
+
+
+def run_loop(cfg: LoopConfig, step_fn: StepFn, state: Any, batches: Batches, run_dir: str | Path, *,
+             prepare: Callable[[Any, int], Any] | None = None, schedule: optax.Schedule | None = None,
+             evaluate: Callable[[int, Any], None] | None = None, stop_after: int | None = None,
+             desc: str = "train", bar_keys: Sequence[str] = ("loss",)) -> LoopResult:
+    """Runs (or resumes) ``cfg.steps`` steps of ``step_fn`` in ``run_dir``.
+
+    ``state`` is the fresh state (a pytree of arrays), also the restore target of a checkpoint
+    (restored arrays take its shardings). Each step's batch is ``prepare(next(batches), step)``
+    (steps count from 1). ``schedule`` adds the learning rate of each logged step to the log.
+    ``evaluate(step, state)`` runs every ``cfg.eval_every`` steps and at the end. ``stop_after``
+    ends the run after the checkpoint of that step, as an interruption would (no evaluation at
+    the end); calling again resumes it.
+    """
+    run_dir = Path(run_dir)
+    metrics = MetricsLog(run_dir / METRICS_FILE)
+    with Checkpointer(run_dir / CHECKPOINT_DIR, keep=cfg.keep_checkpoints) as ckpt:
+        start, skipped_total = 0, 0
+        if ckpt.latest_step() is not None:
+            start, state, saved = ckpt.restore(state)
+            batches.set_state(saved["iterator"])
+            skipped_total = saved["skipped_steps"]
+            log.info("resumed from the checkpoint of step %d in %s", start, ckpt.directory)
+        metrics.truncate_after(start)
+        timer = StepTimer()
+        timer.tick()
+        bar = progress(cfg.steps, start, desc=desc)
+        step, streak = start, 0
+        try:
+            for step in range(start + 1, cfg.steps + 1):
+                batch = next(batches)
+                state, values = step_fn(state, batch if prepare is None else prepare(batch, step))
+                values = {key: float(value) for key, value in jax.device_get(values).items()}
+                seconds = timer.tick()
+                bar.update(1)
+                skipped = values["skipped"] > 0
+                streak = streak + 1 if skipped else 0
+                skipped_total += skipped
+                if skipped:
+                    log.warning("step %d: non-finite loss or gradient (loss %s), update skipped (%d in a row)",
+                                step, values["loss"], streak)
+                if step % cfg.log_every == 0 or step == cfg.steps:
+                    lr = {} if schedule is None else {"lr": float(schedule(step - 1))}
+                    metrics.write({"step": step, **values, **lr, "skipped_steps": skipped_total, "step_s": seconds})
+                    bar.set_postfix({key: f"{values[key]:.4f}" for key in bar_keys if key in values})
+                if streak >= cfg.max_nonfinite:
+                    last = ckpt.latest_step()
+                    where = "no checkpoint was written yet" if last is None else \
+                        f"the last good checkpoint is step {last} in {ckpt.directory}"
+                    raise TrainingError(f"steps {step - streak + 1}-{step}: {streak} non-finite losses or gradients "
+                                        f"in a row (max_nonfinite {cfg.max_nonfinite}); {where}")
+                if evaluate is not None and cfg.eval_every and step % cfg.eval_every == 0 and step < cfg.steps:
+                    evaluate(step, state)
+                if step % cfg.checkpoint_every == 0 or step == cfg.steps or step == stop_after:
+                    if skipped:
+                        log.warning("step %d: its update was skipped, so its checkpoint is not written", step)
+                    else:
+                        ckpt.save(step, state, {"iterator": batches.get_state(), "skipped_steps": skipped_total})
+                if step == stop_after:
+                    break
+        finally:
+            bar.close()
+    stopped = step < cfg.steps
+    if evaluate is not None and not stopped:
+        evaluate(step, state)
+    mean = timer.mean()
+    return LoopResult(state=state, step=step, stopped=stopped, skipped_steps=skipped_total,
+                      mean_step_s=None if math.isnan(mean) else mean)

@@ -5,29 +5,33 @@ inscribed point, as at inference), jittered by a few pixels so the model does no
 on exact corners; the target of a prompt is its part's mask. The loss is SAM 2's (focal + dice +
 IoU prediction + object score) on the mask logits upscaled to the input size. Only the LoRA
 adapters train (plus any ``nnx.Param`` matched by ``train_extra``); the frozen base is never
-updated. The batch is split over the run's device mesh (``mesh``: data x fsdp) and the trained
-state is sharded over its ``fsdp`` axis (``train.sharding``). Held-out mask IoU (gIoU/cIoU of the
-OR-ed best masks, box + point prompts) is measured on ``eval_subset`` before and after; the
-trained model is exported as a Hugging Face folder with the adapters merged.
+updated. Images reach the model through ``Sam2Processor``'s ``resize`` and ``normalize``, the
+steps of its inference ``preprocess``, so training and evaluation see the same pixels. The batch
+is split over the run's device mesh (``mesh``: data x fsdp) and the trained state is sharded over
+its ``fsdp`` axis (``train.sharding``). Held-out mask IoU (gIoU/cIoU of the OR-ed best masks,
+box + point prompts) is measured on ``eval_subset`` before and after (and every ``eval_every``
+steps); the trained model is exported as a Hugging Face folder with the adapters merged.
 
-A run directory holds ``config.yaml``, ``metrics.jsonl``, ``curves.png``, ``eval.json``,
-``checkpoints/`` (with the config the checkpoints belong to) and ``model/``. Calling
-``train_sam`` again on the same directory with the same config resumes from the newest
-checkpoint and reaches the same numbers as an uninterrupted run (on another mesh: the same up to
-float rounding).
+The steps, checkpoints, resume and the non-finite guard are the shared run loop's
+(``train.loop``); the optimizer is ``train.optim``'s. A run directory holds ``config.yaml``,
+``metrics.jsonl``, ``curves.png``, ``eval.json``, ``checkpoints/`` (with the config the
+checkpoints belong to) and ``model/``. Calling ``train_sam`` again on the same directory with the
+same config resumes from the newest checkpoint and reaches the same numbers as an uninterrupted
+run (on another mesh: the same up to float rounding).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import functools
 import json
+import logging
 import math
 import re
 import time
 from pathlib import Path
 from typing import Any, Literal
 
+import chex
 import cv2
 import jax
 import jax.numpy as jnp
@@ -40,17 +44,22 @@ from affgrasp_jax.config import DataConfig, SynthConfig
 from affgrasp_jax.data.pipeline import make_dataset
 from affgrasp_jax.data.prompts import prompt_arrays, prompts_from_mask
 from affgrasp_jax.data.ragnet import Subset, open_subset
-from affgrasp_jax.eval.metrics import IoUAccumulator
-from affgrasp_jax.models import lora
-from affgrasp_jax.models.sam2 import Sam2Config, Sam2Model
-from affgrasp_jax.models.sam2.config import LoraConfig, for_image_size, read_hf_config
+from affgrasp_jax.data.sample import LoadedSample
+from affgrasp_jax.eval.runner import score_subset
+from affgrasp_jax.models.lora import LoraConfig, apply_lora, split_trainable
+from affgrasp_jax.models.sam2 import MASK_DECODER_LORA_TARGET, Sam2Config, Sam2Model, lora_target
+from affgrasp_jax.models.sam2.config import for_image_size, read_hf_config
 from affgrasp_jax.models.sam2.losses import LossConfig, mask_iou, sam2_loss, upscale_logits
 from affgrasp_jax.models.sam2.predictor import Sam2Predictor
-from affgrasp_jax.models.sam2.processing import IMAGENET_MEAN, IMAGENET_STD
+from affgrasp_jax.models.sam2.processing import Sam2Processor
 from affgrasp_jax.models.sam2.prompt_encoder import NOT_A_POINT_LABEL
-from affgrasp_jax.train.checkpoint import Checkpointer
-from affgrasp_jax.train.loop import MetricsLog, StepTimer, plot_curves, progress, read_metrics
+from affgrasp_jax.train.loop import CHECKPOINT_DIR, METRICS_FILE, LoopConfig, check_loop, run_loop
+from affgrasp_jax.train.metrics import plot_curves, read_metrics
+from affgrasp_jax.train.optim import OptimConfig, check_optim, guarded_update, make_optimizer
+from affgrasp_jax.train.rundir import check_resumable, data_root
 from affgrasp_jax.train.sharding import MeshConfig, build_mesh, constrain_state, place_batch, place_state
+
+log = logging.getLogger(__name__)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -59,17 +68,6 @@ class JitterConfig:
 
     box: float = 4.0
     point: float = 2.0
-
-
-@dataclasses.dataclass(frozen=True)
-class OptimConfig:
-    """AdamW on the trainable parameters, linear warm-up then cosine decay to ``min_lr_ratio * learning_rate``."""
-
-    learning_rate: float = 1e-4
-    weight_decay: float = 0.01
-    warmup_steps: int = 0
-    min_lr_ratio: float = 0.1
-    grad_clip: float = 1.0
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,13 +81,15 @@ class SamTrainConfig:
     ``lora.rank=0`` with ``train_extra='^'`` trains every parameter (a full training, e.g. of a
     base model to adapt later). ``mesh`` splits the batch over ``data`` x ``fsdp`` (``batch_size``
     must divide by it) and shards the trained state over ``fsdp``; it may change on resume.
+    ``eval_every`` adds held-out evaluations during the run (0: before and after only);
+    ``max_nonfinite`` non-finite steps in a row stop it (``train.loop``).
     """
 
     model: str = ""
-    model_preset: str = "tiny"
+    model_preset: str = "hiera-tiny"
     image_size: int = 1024
     lora: LoraConfig = dataclasses.field(
-        default_factory=lambda: LoraConfig(rank=8, alpha=16.0, image_encoder=True, mask_decoder=True))
+        default_factory=lambda: LoraConfig(rank=8, alpha=16.0, target=lora_target()))
     train_extra: str = ""
     data_root: str = ""
     synth: SynthConfig = dataclasses.field(default_factory=SynthConfig)
@@ -107,6 +107,8 @@ class SamTrainConfig:
     log_every: int = 10
     checkpoint_every: int = 100
     keep_checkpoints: int = 3
+    eval_every: int = 0
+    max_nonfinite: int = 5
     eval_batch_size: int = 4
     convention: Literal["ragnet", "visionreasoner"] = "ragnet"
     mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)
@@ -114,27 +116,30 @@ class SamTrainConfig:
 
 C.register_preset(SamTrainConfig, "hiera-tiny")(SamTrainConfig)
 C.register_preset(SamTrainConfig, "tiny")(lambda: SamTrainConfig(
-    model_preset="tiny-test", image_size=128, lora=LoraConfig(rank=4, alpha=8.0, image_encoder=False, mask_decoder=True),
+    model_preset="tiny", image_size=128, lora=LoraConfig(rank=4, alpha=8.0, target=MASK_DECODER_LORA_TARGET),
     synth=C.preset(SynthConfig, "tiny"), batch_size=2, max_objects=2, steps=16,
     optim=OptimConfig(learning_rate=1e-3), log_every=2, checkpoint_every=8, keep_checkpoints=2,
 ))
 
 
+def loop_config(cfg: SamTrainConfig) -> LoopConfig:
+    """The run-loop settings of ``cfg``."""
+    return LoopConfig(steps=cfg.steps, log_every=cfg.log_every, checkpoint_every=cfg.checkpoint_every,
+                      keep_checkpoints=cfg.keep_checkpoints, eval_every=cfg.eval_every,
+                      max_nonfinite=cfg.max_nonfinite)
+
+
 def check_config(cfg: SamTrainConfig) -> None:
     """Raises ``ConfigError`` naming the first field that cannot work."""
-    positive = ("image_size", "batch_size", "max_objects", "steps", "log_every", "checkpoint_every",
-                "keep_checkpoints", "eval_batch_size")
-    for name in positive:
+    check_loop(loop_config(cfg))
+    for name in ("image_size", "batch_size", "max_objects", "eval_batch_size"):
         if getattr(cfg, name) < 1:
             raise C.ConfigError(f"{name} must be at least 1, got {getattr(cfg, name)}")
     if cfg.lora.rank == 0 and not cfg.train_extra:
         raise C.ConfigError("nothing to train: set lora.rank > 0 or train_extra")
     if cfg.jitter.box < 0 or cfg.jitter.point < 0:
         raise C.ConfigError("jitter.box and jitter.point must be >= 0")
-    if cfg.optim.learning_rate <= 0:
-        raise C.ConfigError(f"optim.learning_rate must be positive, got {cfg.optim.learning_rate}")
-    if not 0 <= cfg.optim.warmup_steps < cfg.steps:
-        raise C.ConfigError(f"optim.warmup_steps must be in [0, steps={cfg.steps}), got {cfg.optim.warmup_steps}")
+    check_optim(cfg.optim, cfg.steps)
     if cfg.mesh.tensor != 1:
         raise C.ConfigError(f"mesh.tensor must be 1 (SAM 2 training splits the batch over data and fsdp), "
                             f"got {cfg.mesh.tensor}")
@@ -146,129 +151,81 @@ def check_config(cfg: SamTrainConfig) -> None:
 
 
 # --------------------------------------------------------------------------------------------
-# Model, trainable split and optimizer
+# The model
 
 
 def build_model(cfg: SamTrainConfig) -> Sam2Model:
     """The SAM 2 to fine-tune, with ``cfg.lora`` adapters, at ``cfg.image_size``."""
     if cfg.model:
         base = read_hf_config(cfg.model)
-        model_cfg = dataclasses.replace(base, lora=cfg.lora)
-        if cfg.image_size != base.vision.backbone.image_size:
-            model_cfg = for_image_size(model_cfg, cfg.image_size)
-        return Sam2Model.from_pretrained(cfg.model, config=model_cfg)
-    model_cfg = dataclasses.replace(for_image_size(C.preset(Sam2Config, cfg.model_preset), cfg.image_size),
-                                    lora=cfg.lora)
-    return Sam2Model(model_cfg, rngs=nnx.Rngs(cfg.seed))
-
-
-def trainable_filter(train_extra: str = "") -> Any:
-    """The nnx filter of what trains: every ``LoRAParam``, plus ``nnx.Param`` paths matching ``train_extra``."""
-    if not train_extra:
-        return lora.LoRAParam
-    regex = re.compile(train_extra)
-
-    def extra(path: tuple, value: Any) -> bool:
-        return isinstance(value, nnx.Param) and bool(regex.search("/".join(str(p) for p in path)))
-
-    return nnx.Any(lora.LoRAParam, extra)
-
-
-def split_trainable(model: Sam2Model, train_extra: str = "") -> tuple[nnx.GraphDef, nnx.State, nnx.State]:
-    """``(graphdef, trainable, frozen)`` of ``model``; ``ConfigError`` when nothing (or no extra) would train."""
-    graphdef, trainable, frozen = nnx.split(model, trainable_filter(train_extra), ...)
-    if not nnx.to_flat_state(trainable):
-        raise C.ConfigError(f"no parameter is trainable (lora.rank {model.config.lora.rank}, "
-                            f"train_extra {train_extra!r} matches nothing)")
-    if train_extra and len(nnx.to_flat_state(trainable)) == 2 * len(lora.lora_layers(model)):
-        raise C.ConfigError(f"train_extra {train_extra!r} matches no parameter path")
-    return graphdef, trainable, frozen
-
-
-def make_optimizer(optim: OptimConfig, steps: int) -> tuple[optax.GradientTransformation, optax.Schedule]:
-    """Clipped AdamW and its learning-rate schedule."""
-    schedule = optax.warmup_cosine_decay_schedule(
-        init_value=0.0 if optim.warmup_steps else optim.learning_rate, peak_value=optim.learning_rate,
-        warmup_steps=optim.warmup_steps, decay_steps=steps, end_value=optim.learning_rate * optim.min_lr_ratio)
-    tx = optax.chain(optax.clip_by_global_norm(optim.grad_clip),
-                     optax.adamw(schedule, weight_decay=optim.weight_decay))
-    return tx, schedule
-
-
-def init_state(model: Sam2Model, cfg: SamTrainConfig,
-               mesh: jax.sharding.Mesh) -> tuple[nnx.GraphDef, nnx.State, nnx.State, optax.OptState]:
-    """``(graphdef, trainable, frozen, opt_state)`` of a fresh run of ``cfg``, placed on ``mesh``.
-
-    Also the restore target of a checkpoint: restored arrays take these shardings.
-    """
-    graphdef, trainable, frozen = split_trainable(model, cfg.train_extra)
-    tx, _ = make_optimizer(cfg.optim, cfg.steps)
-    trainable, frozen = place_state(trainable, mesh), place_state(frozen, mesh)
-    return graphdef, trainable, frozen, place_state(tx.init(trainable), mesh)
+        model_cfg = base if cfg.image_size == base.vision.backbone.image_size else for_image_size(base, cfg.image_size)
+        model = Sam2Model.from_pretrained(cfg.model, config=model_cfg)
+    else:
+        model = Sam2Model(for_image_size(C.preset(Sam2Config, cfg.model_preset), cfg.image_size), rngs=nnx.Rngs(cfg.seed))
+    apply_lora(model, cfg.lora, rngs=nnx.Rngs(cfg.seed + 1))
+    return model
 
 
 # --------------------------------------------------------------------------------------------
 # The pure train step
 
 
+def loss_and_metrics(graphdef: nnx.GraphDef, loss_cfg: LossConfig, trainable: nnx.State, frozen: nnx.State,
+                     batch: dict[str, jax.Array]) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """SAM 2's loss on ``batch`` and its parts, plus ``train_iou``: the IoU of the mask the predictor
+    would keep (highest predicted IoU), over real objects."""
+    model = nnx.merge(graphdef, trainable, frozen)
+    out = model(pixel_values=batch["pixel_values"], input_boxes=batch["input_boxes"],
+                input_points=batch["input_points"], input_labels=batch["input_labels"],
+                multimask_output=True, training=True)
+    logits = upscale_logits(out.pred_masks, *batch["target_masks"].shape[-2:])
+    total, parts = sam2_loss(logits, out.iou_scores, out.object_score_logits, batch["target_masks"],
+                             batch["valid"], loss_cfg)
+    best = jnp.argmax(out.iou_scores, axis=-1)[..., None, None, None]
+    chosen = jnp.take_along_axis(logits, best, axis=2)[:, :, 0]
+    ious = mask_iou(chosen, batch["target_masks"])
+    parts["train_iou"] = jnp.sum(ious * batch["valid"]) / jnp.maximum(batch["valid"].sum(), 1.0)
+    return total, parts
+
+
 def train_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, loss_cfg: LossConfig,
-               trainable: nnx.State, frozen: nnx.State, opt_state: optax.OptState,
-               batch: dict[str, jax.Array]) -> tuple[nnx.State, optax.OptState, dict[str, jax.Array]]:
-    """One AdamW update of ``trainable`` on ``batch``; returns the new state and the step's metrics.
+               state: dict[str, Any], frozen: nnx.State,
+               batch: dict[str, jax.Array]) -> tuple[dict[str, Any], dict[str, jax.Array]]:
+    """One AdamW update of ``state`` (``trainable``, ``opt_state``) on ``batch``, skipped when not finite.
 
     ``batch`` holds ``pixel_values`` (b, 3, S, S), ``input_boxes`` (b, p, 4), ``input_points``
-    (b, p, 1, 2), ``input_labels`` (b, p, 1), ``target_masks`` (b, p, S, S) and ``valid`` (b, p).
+    (b, p, 1, 2), ``input_labels`` (b, p, 1), ``target_masks`` (b, p, S, S) and ``valid`` (b, p)
+    (``check_batch``). Returns the new state and the step's metrics (``skipped`` among them).
     """
 
     def loss_fn(params: nnx.State) -> tuple[jax.Array, dict[str, jax.Array]]:
-        model = nnx.merge(graphdef, params, frozen)
-        out = model(pixel_values=batch["pixel_values"], input_boxes=batch["input_boxes"],
-                    input_points=batch["input_points"], input_labels=batch["input_labels"],
-                    multimask_output=True, training=True)
-        size = batch["target_masks"].shape[-2:]
-        logits = upscale_logits(out.pred_masks, *size)
-        total, parts = sam2_loss(logits, out.iou_scores, out.object_score_logits, batch["target_masks"],
-                                 batch["valid"], loss_cfg)
-        # IoU of the mask the predictor would keep (highest predicted IoU), over real objects
-        best = jnp.argmax(out.iou_scores, axis=-1)[..., None, None, None]
-        chosen = jnp.take_along_axis(logits, best, axis=2)[:, :, 0]
-        ious = mask_iou(chosen, batch["target_masks"])
-        parts["train_iou"] = jnp.sum(ious * batch["valid"]) / jnp.maximum(batch["valid"].sum(), 1.0)
-        return total, parts
+        return loss_and_metrics(graphdef, loss_cfg, params, frozen, batch)
 
-    (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(trainable)
-    updates, opt_state = tx.update(grads, opt_state, trainable)
-    trainable = optax.apply_updates(trainable, updates)
-    return trainable, opt_state, {"loss": loss, **parts, "grad_norm": optax.tree.norm(grads)}
+    (loss, parts), grads = jax.value_and_grad(loss_fn, has_aux=True)(state["trainable"])
+    trainable, opt_state, guard = guarded_update(tx, state["trainable"], state["opt_state"], grads, loss)
+    return {"trainable": trainable, "opt_state": opt_state}, {"loss": loss, **parts, **guard}
 
 
-@functools.lru_cache(maxsize=4)
-def compiled_train_step(graphdef: nnx.GraphDef, optim: OptimConfig, steps: int, loss_cfg: LossConfig,
-                        mesh: jax.sharding.Mesh) -> Any:
-    """``train_step`` jitted for one model structure, optimizer and mesh (cached: one compile per process).
-
-    The inputs arrive placed (``place_state``, ``place_batch``); the new state is pinned to the
-    same layout, so every step, and a checkpoint restored onto that layout, reuses one executable.
-    """
-    tx, _ = make_optimizer(optim, steps)
-
-    def step(trainable: nnx.State, frozen: nnx.State, opt_state: optax.OptState,
-             batch: dict[str, jax.Array]) -> tuple[nnx.State, optax.OptState, dict[str, jax.Array]]:
-        trainable, opt_state, metrics = train_step(graphdef, tx, loss_cfg, trainable, frozen, opt_state, batch)
-        return constrain_state(trainable, mesh), constrain_state(opt_state, mesh), metrics
-
-    return jax.jit(step)
+def check_batch(batch: dict[str, Any], cfg: SamTrainConfig) -> None:
+    """``ValueError`` naming the key of ``batch`` whose shape or dtype is not what ``train_step`` takes."""
+    b, p, s = cfg.batch_size, cfg.max_objects, cfg.image_size
+    expected = {
+        "pixel_values": ((b, 3, s, s), jnp.float32),
+        "input_boxes": ((b, p, 4), jnp.float32),
+        "input_points": ((b, p, 1, 2), jnp.float32),
+        "input_labels": ((b, p, 1), jnp.int32),
+        "target_masks": ((b, p, s, s), jnp.float32),
+        "valid": ((b, p), jnp.float32),
+    }
+    if set(batch) != set(expected):
+        raise ValueError(f"batch keys {sorted(batch)} are not {sorted(expected)}")
+    for key, (shape, dtype) in expected.items():
+        chex.assert_shape(batch[key], shape, custom_message=f"batch[{key!r}]", exception_type=ValueError)
+        chex.assert_type(batch[key], dtype, custom_message=f"batch[{key!r}]", exception_type=ValueError)
 
 
 # --------------------------------------------------------------------------------------------
 # Batches: prompts from the masks, jittered
-
-
-def normalise(images: np.ndarray) -> np.ndarray:
-    """``(b, S, S, 3)`` uint8 images already at the model size -> ``(b, 3, S, S)`` float32 pixel values."""
-    mean = np.asarray(IMAGENET_MEAN, np.float32)
-    std = np.asarray(IMAGENET_STD, np.float32)
-    return ((images.astype(np.float32) / 255.0 - mean) / std).transpose(0, 3, 1, 2)
 
 
 def prompt_targets(mask: np.ndarray, cfg: SamTrainConfig) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -295,11 +252,12 @@ def jitter(boxes: np.ndarray, points: np.ndarray, cfg: JitterConfig, size: int,
 
 
 def prepare_batch(batch: dict[str, np.ndarray], cfg: SamTrainConfig, step: int) -> dict[str, np.ndarray]:
-    """A pipeline batch -> the model inputs of ``train_step``, jittered by a generator of ``(seed, step)``."""
+    """A pipeline batch (images already ``Sam2Processor.resize``-d) -> the inputs of ``train_step``,
+    jittered by a generator of ``(seed, step)``."""
     rng = np.random.default_rng([cfg.seed, step])
     b, size, p = len(batch["image"]), cfg.image_size, cfg.max_objects
     out = {
-        "pixel_values": normalise(batch["image"]),
+        "pixel_values": Sam2Processor(size).normalize(batch["image"]),
         "input_boxes": np.zeros((b, p, 4), np.float32),
         "input_points": np.zeros((b, p, 1, 2), np.float32),
         "input_labels": np.full((b, p, 1), NOT_A_POINT_LABEL, np.int32),
@@ -325,158 +283,155 @@ def prepare_batch(batch: dict[str, np.ndarray], cfg: SamTrainConfig, step: int) 
 # --------------------------------------------------------------------------------------------
 # Evaluation: held-out mask IoU from box + point prompts
 
-_PREDICTORS: dict[nnx.GraphDef, Sam2Predictor] = {}
 
-
-def predictor_for(model: Sam2Model) -> Sam2Predictor:
-    """A predictor of ``model``'s weights, reusing the compiled one of an equal model structure."""
-    graphdef = nnx.graphdef(model)
-    predictor = _PREDICTORS.get(graphdef)
-    if predictor is None:
-        _PREDICTORS.clear()  # keep one: a predictor holds a reference to a full set of weights
-        predictor = _PREDICTORS[graphdef] = Sam2Predictor(model)
-    else:
-        predictor.update(model)
-    return predictor
-
-
-def evaluate(model: Sam2Model, subset: Subset, cfg: SamTrainConfig) -> dict[str, Any]:
+def evaluate(predictor: Sam2Predictor, subset: Subset, cfg: SamTrainConfig) -> dict[str, Any]:
     """gIoU/cIoU on ``subset`` of each sample's OR-ed best masks, prompted by its parts' box + point."""
-    predictor = predictor_for(model)
-    accumulator = IoUAccumulator(cfg.convention)
 
-    def score(chunk: list[Any]) -> None:
-        prompts = [prompt_arrays(prompts_from_mask(s.mask, cfg.per_component, cfg.min_area)) for s in chunk]
-        results = predictor.predict([s.image for s in chunk], [b for b, _ in prompts], [p for _, p in prompts],
+    def predict(batch: list[LoadedSample]) -> list[np.ndarray]:
+        prompts = [prompt_arrays(prompts_from_mask(s.mask, cfg.per_component, cfg.min_area)) for s in batch]
+        results = predictor.predict([s.image for s in batch], [b for b, _ in prompts], [p for _, p in prompts],
                                     union=True)
-        for sample, result in zip(chunk, results):
-            accumulator.add(sample.sample.sample_id, result.union, sample.mask, subset=subset.name)
+        return [result.union for result in results]
 
-    chunk: list[Any] = []
-    for sample in subset.iter_loaded():
-        chunk.append(sample)
-        if len(chunk) == cfg.eval_batch_size:
-            score(chunk)
-            chunk = []
-    if chunk:
-        score(chunk)
-    summary = accumulator.summary()
+    summary = score_subset(subset, predict, convention=cfg.convention, batch_size=cfg.eval_batch_size,
+                           subset_name=subset.name).summary()
     if subset.name not in summary:
         raise C.ConfigError(f"{subset.name}: no sample could be loaded for evaluation")
     return summary[subset.name]
 
 
 # --------------------------------------------------------------------------------------------
-# The run
+# The trainer and the run
 
 
-def _has_checkpoints(ckpt_dir: Path) -> bool:
-    return ckpt_dir.is_dir() and any(p.is_dir() and p.name.isdigit() for p in ckpt_dir.iterdir())
+def train_batches(cfg: SamTrainConfig, subset: Subset, processor: Sam2Processor) -> Any:
+    """The resumable iterator of the run's pipeline batches: shuffled, enough epochs for ``cfg.steps``,
+    images resized by ``processor.resize`` (the inference resize)."""
+    epochs = math.ceil(cfg.steps * cfg.batch_size / max(len(subset), 1)) + 1
+    data_cfg = DataConfig(root=str(subset.root), subset=subset.name, image_size=cfg.image_size,
+                          batch_size=cfg.batch_size, shuffle=True, seed=cfg.seed, num_epochs=epochs,
+                          drop_remainder=True)
+    return iter(make_dataset(subset, data_cfg, image_transform=processor.resize))
 
 
-def _data_root(cfg: SamTrainConfig, out: Path, resuming: bool) -> Path:
-    if cfg.data_root:
-        return Path(cfg.data_root)
-    from affgrasp_jax.data.synthetic import generate
+class SamTrainer:
+    """The SAM 2 of one config on one mesh: its trainable split, optimizer, compiled step and predictor.
 
-    root = out / "data"
-    # generation is deterministic in cfg.synth, and a resumed run has the same config: reuse it
-    if not (resuming and (root / "synth_meta.json").exists()):
-        generate(cfg.synth, root)
-    return root
+    It holds no run in progress: ``initial_state()`` is a run's fresh state (also the restore
+    target of its checkpoints), and ``evaluate`` and ``export`` take the trainable weights to use,
+    so the model keeps its initial weights and one trainer (one compile) serves every run of its
+    config. Evaluation and export run on one device, as a predictor does.
+    """
+
+    def __init__(self, cfg: SamTrainConfig, mesh: jax.sharding.Mesh | None = None):
+        check_config(cfg)
+        self.cfg = cfg
+        self.mesh = build_mesh(cfg.mesh, cfg.batch_size) if mesh is None else mesh
+        self.processor = Sam2Processor(cfg.image_size)
+        self.graphdef, self._trainable, self._frozen = split_trainable(build_model(cfg), cfg.train_extra)
+        self.tx, self.schedule = make_optimizer(cfg.optim, cfg.steps)
+        self._placed_trainable = place_state(self._trainable, self.mesh)
+        self._placed_frozen = place_state(self._frozen, self.mesh)
+        self._predictor: Sam2Predictor | None = None
+        graphdef, tx, loss_cfg, mesh = self.graphdef, self.tx, cfg.loss, self.mesh
+
+        def step(state: dict[str, Any], frozen: nnx.State,
+                 batch: dict[str, jax.Array]) -> tuple[dict[str, Any], dict[str, jax.Array]]:
+            state, metrics = train_step(graphdef, tx, loss_cfg, state, frozen, batch)
+            # the new state keeps the layout it came in, so every step (and a restored
+            # checkpoint) reuses one executable
+            return constrain_state(state, mesh), metrics
+
+        self._step = jax.jit(step)
+
+    @property
+    def trainable_parameters(self) -> int:
+        """How many numbers train."""
+        return sum(v.get_value().size for _, v in nnx.to_flat_state(self._trainable))
+
+    def initial_state(self) -> dict[str, Any]:
+        """``{"trainable", "opt_state"}`` of a fresh run, placed on the mesh."""
+        return {"trainable": self._placed_trainable,
+                "opt_state": place_state(self.tx.init(self._placed_trainable), self.mesh)}
+
+    def prepare(self, batch: dict[str, np.ndarray], step: int) -> dict[str, jax.Array]:
+        """A pipeline batch -> the placed inputs of step ``step``."""
+        return place_batch(prepare_batch(batch, self.cfg, step), self.mesh)
+
+    def step(self, state: dict[str, Any], batch: dict[str, jax.Array]) -> tuple[dict[str, Any], dict[str, jax.Array]]:
+        """The compiled ``train_step``, after ``check_batch``."""
+        check_batch(batch, self.cfg)
+        return self._step(state, self._placed_frozen, batch)
+
+    def model_with(self, trainable: nnx.State) -> Sam2Model:
+        """The model with ``trainable`` weights, on the first device."""
+        return nnx.merge(self.graphdef, jax.device_put(trainable, jax.devices()[0]), self._frozen)
+
+    def evaluate(self, trainable: nnx.State, subset: Subset) -> dict[str, Any]:
+        """``evaluate`` of the model with ``trainable`` weights (one predictor: compiled once)."""
+        model = self.model_with(trainable)
+        if self._predictor is None:
+            self._predictor = Sam2Predictor(model)
+        else:
+            self._predictor.update(model)
+        return evaluate(self._predictor, subset, self.cfg)
+
+    def export(self, trainable: nnx.State, folder: str | Path) -> Path:
+        """The model with ``trainable`` weights as a Hugging Face folder, adapters merged."""
+        return self.model_with(trainable).save_pretrained(folder)
 
 
-def _check_resumable(cfg: SamTrainConfig, ckpt_dir: Path) -> None:
-    """Writes the run's config beside its checkpoints, or checks a resumed run has the same one."""
-    saved = ckpt_dir / "config.yaml"
-    if saved.exists() and _has_checkpoints(ckpt_dir):
-        # the mesh may change (another machine): checkpoints restore onto any layout
-        previous = dataclasses.replace(C.from_dict(SamTrainConfig, C.load_file(saved)), mesh=cfg.mesh)
-        if previous != cfg:
-            changed = sorted(k for k, v in C.to_dict(cfg).items() if C.to_dict(previous)[k] != v)
-            raise C.ConfigError(f"{ckpt_dir} holds checkpoints of another config (differs in {', '.join(changed)}); "
-                                "resume with the same config or choose a new output folder")
-    else:
-        C.save(cfg, saved)
-
-
-def train_sam(cfg: SamTrainConfig, out: str | Path, *, stop_after: int | None = None) -> dict[str, Any]:
+def train_sam(cfg: SamTrainConfig, out: str | Path, *, stop_after: int | None = None,
+              trainer: SamTrainer | None = None) -> dict[str, Any]:
     """Runs (or resumes) the fine-tuning of ``cfg`` in ``out``; returns the run's report.
 
     ``stop_after`` ends the run after saving the checkpoint of that step, as an interruption
-    would (no final evaluation or export); calling again resumes it.
+    would (no final evaluation or export); calling again resumes it. ``trainer`` is a
+    ``SamTrainer`` of the same config to reuse (its compiled step); by default a new one.
     """
     check_config(cfg)
-    mesh = build_mesh(cfg.mesh, cfg.batch_size)
+    mesh = build_mesh(cfg.mesh, cfg.batch_size) if trainer is None else trainer.mesh
+    if trainer is not None and trainer.cfg != cfg:
+        raise ValueError("the trainer was built for another config")
     out = Path(out)
     started = time.perf_counter()
-    ckpt_dir = out / "checkpoints"
-    _check_resumable(cfg, ckpt_dir)
-    root = _data_root(cfg, out, resuming=_has_checkpoints(ckpt_dir))
+    resuming = check_resumable(cfg, out / CHECKPOINT_DIR)
+    root = data_root(cfg.data_root, cfg.synth, out, resuming)
     train_subset, eval_subset = open_subset(root, cfg.train_subset), open_subset(root, cfg.eval_subset)
+    trainer = SamTrainer(cfg, mesh) if trainer is None else trainer
+    log.info("mesh data=%d fsdp=%d over %d device(s)", mesh.shape["data"], mesh.shape["fsdp"], mesh.devices.size)
 
-    model = build_model(cfg)
-    graphdef, trainable, frozen, opt_state = init_state(model, cfg, mesh)
-    print(f"mesh data={mesh.shape['data']} fsdp={mesh.shape['fsdp']} over {mesh.devices.size} device(s)")
-    _, schedule = make_optimizer(cfg.optim, cfg.steps)
-    epochs = math.ceil(cfg.steps * cfg.batch_size / max(len(train_subset), 1)) + 1
-    data_cfg = DataConfig(root=str(root), subset=cfg.train_subset, image_size=cfg.image_size,
-                          batch_size=cfg.batch_size, shuffle=True, seed=cfg.seed, num_epochs=epochs,
-                          drop_remainder=True)
-    batches = iter(make_dataset(train_subset, data_cfg))
+    batches = train_batches(cfg, train_subset, trainer.processor)
 
-    log = MetricsLog(out / "metrics.jsonl")
+    state = trainer.initial_state()
     eval_path = out / "eval.json"
-    evals = json.loads(eval_path.read_text()) if eval_path.exists() else {}
-    with Checkpointer(ckpt_dir, keep=cfg.keep_checkpoints) as ckpt:
-        start = 0
-        if ckpt.latest_step() is not None:
-            start, state, data_state = ckpt.restore({"trainable": trainable, "opt_state": opt_state})
-            trainable, opt_state = state["trainable"], state["opt_state"]
-            batches.set_state(data_state)
-            print(f"resumed from the checkpoint of step {start} in {ckpt_dir}")
-        if start == 0 or "before" not in evals:
-            evals = {"subset": cfg.eval_subset, "before": evaluate(model, eval_subset, cfg)}
-            eval_path.write_text(json.dumps(evals, indent=2) + "\n")
-        print(f"held-out {cfg.eval_subset} before: gIoU {evals['before']['gIoU']:.4f}, cIoU {evals['before']['cIoU']:.4f}")
-        log.truncate_after(start)
+    evals = json.loads(eval_path.read_text()) if resuming and eval_path.exists() else {}
+    if "before" not in evals:
+        evals = {"subset": cfg.eval_subset, "before": trainer.evaluate(state["trainable"], eval_subset)}
+        eval_path.write_text(json.dumps(evals, indent=2) + "\n")
+    log.info("held-out %s before: gIoU %.4f, cIoU %.4f", cfg.eval_subset, evals["before"]["gIoU"],
+             evals["before"]["cIoU"])
 
-        step_fn = compiled_train_step(graphdef, cfg.optim, cfg.steps, cfg.loss, mesh)
-        timer = StepTimer()
-        timer.tick()
-        bar = progress(cfg.steps, start, desc="train sam")
-        step = start
-        for step in range(start + 1, cfg.steps + 1):
-            inputs = place_batch(prepare_batch(next(batches), cfg, step), mesh)
-            trainable, opt_state, metrics = step_fn(trainable, frozen, opt_state, inputs)
-            jax.block_until_ready(metrics)
-            seconds = timer.tick()
-            bar.update(1)
-            if step % cfg.log_every == 0 or step == cfg.steps:
-                record = {"step": step, **{k: float(v) for k, v in metrics.items()},
-                          "lr": float(schedule(step - 1)), "step_s": seconds}
-                log.write(record)
-                bar.set_postfix(loss=f"{record['loss']:.4f}", iou=f"{record['train_iou']:.3f}")
-            if step % cfg.checkpoint_every == 0 or step == cfg.steps or step == stop_after:
-                ckpt.save(step, {"trainable": trainable, "opt_state": opt_state}, batches.get_state())
-            if step == stop_after:
-                break
-        bar.close()
+    def evaluate_at(step: int, state: dict[str, Any]) -> None:
+        result = trainer.evaluate(state["trainable"], eval_subset)
+        if step == cfg.steps:
+            evals["after"] = result
+        else:
+            evals.setdefault("during", {})[str(step)] = result
+        eval_path.write_text(json.dumps(evals, indent=2) + "\n")
+        log.info("held-out %s at step %d: gIoU %.4f, cIoU %.4f", cfg.eval_subset, step, result["gIoU"], result["cIoU"])
 
-    mean_step = timer.mean()
-    report: dict[str, Any] = {"step": step, "steps": cfg.steps, "mesh": dict(mesh.shape),
-                              "mean_step_s": None if math.isnan(mean_step) else mean_step,
-                              "trainable_parameters": sum(v.get_value().size for _, v in nnx.to_flat_state(trainable))}
-    if step < cfg.steps:
-        return report | {"stopped": True}
-    # evaluation and export run on one device, as the "before" evaluation did (no recompile)
-    nnx.update(model, jax.device_put(trainable, jax.devices()[0]))
-    evals["after"] = evaluate(model, eval_subset, cfg)
-    eval_path.write_text(json.dumps(evals, indent=2) + "\n")
-    records = read_metrics(log.path)
+    run = run_loop(loop_config(cfg), trainer.step, state, batches, out, prepare=trainer.prepare,
+                   schedule=trainer.schedule, evaluate=evaluate_at, stop_after=stop_after, desc="train sam",
+                   bar_keys=("loss", "train_iou"))
+    report: dict[str, Any] = {"step": run.step, "steps": cfg.steps, "mesh": dict(mesh.shape),
+                              "mean_step_s": run.mean_step_s, "trainable_parameters": trainer.trainable_parameters,
+                              "skipped_steps": run.skipped_steps, "stopped": run.stopped}
+    if run.stopped:
+        return report
     before, after = evals["before"], evals["after"]
-    plot_curves(records, out / "curves.png", ["loss", "loss_mask", "loss_dice", "loss_iou", "train_iou"],
+    plot_curves(read_metrics(out / METRICS_FILE), out / "curves.png",
+                ["loss", "loss_mask", "loss_dice", "loss_iou", "train_iou"],
                 title=f"held-out {cfg.eval_subset} gIoU {before['gIoU']:.3f} -> {after['gIoU']:.3f}")
-    exported = model.save_pretrained(out / "model")
-    return report | {"eval": evals, "model": str(exported),
-                     "seconds": round(time.perf_counter() - started, 2)}
+    exported = trainer.export(run.state["trainable"], out / "model")
+    return report | {"eval": evals, "model": str(exported), "seconds": round(time.perf_counter() - started, 2)}

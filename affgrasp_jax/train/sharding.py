@@ -75,19 +75,23 @@ def array_spec(shape: tuple[int, ...], mesh: Mesh) -> P:
     return P(*([None] * dim + ["fsdp"]))
 
 
-def state_shardings(tree: Any, mesh: Mesh) -> Any:
-    """A ``NamedSharding`` per array leaf of ``tree`` (concrete, abstract or traced)."""
+def fsdp_shardings(tree: Any, mesh: Mesh) -> Any:
+    """A ``NamedSharding`` per array leaf of ``tree`` (concrete, abstract or traced), by shape (``array_spec``).
+
+    Unlike ``parallel.partition.state_shardings``, which places parameters by name rules, this
+    needs no rule and fits any tree, optimizer state included.
+    """
     return jax.tree.map(lambda x: NamedSharding(mesh, array_spec(tuple(x.shape), mesh)), tree)
 
 
 def place_state(tree: Any, mesh: Mesh) -> Any:
     """``tree`` with every array put onto its sharding."""
-    return jax.device_put(tree, state_shardings(tree, mesh))
+    return jax.device_put(tree, fsdp_shardings(tree, mesh))
 
 
 def constrain_state(tree: Any, mesh: Mesh) -> Any:
     """Inside ``jit``: pins ``tree``'s arrays to their shardings (a step returns the layout it was given)."""
-    return jax.lax.with_sharding_constraint(tree, state_shardings(tree, mesh))
+    return jax.lax.with_sharding_constraint(tree, fsdp_shardings(tree, mesh))
 
 
 def place_batch(batch: dict[str, np.ndarray], mesh: Mesh) -> dict[str, jax.Array]:

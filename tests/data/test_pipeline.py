@@ -1,4 +1,4 @@
-"""grain pipelines over a tiny hand-made subset: shapes, padding, order, shards, resuming."""
+"""grain pipelines over a tiny hand-made subset: shapes, padding, order, shards, placeholders, resuming."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from affgrasp_jax.config import DataConfig
-from affgrasp_jax.data.pipeline import SubsetSource, make_dataset, pad_batch
+from affgrasp_jax.data.pipeline import PAD_INDEX, RowReader, make_dataset, pad_batch, shard_indices
 from affgrasp_jax.data.ragnet import open_subset
 from affgrasp_jax.data.sample import DataError, read_image
 
@@ -93,9 +93,18 @@ def test_drop_remainder(subset):
 
 
 def test_pad_batch_full_batch_is_all_valid():
-    examples = [{"index": np.int32(i), "mask": np.ones((2, 2), bool)} for i in range(2)]
+    examples = [{"index": np.int32(i), "mask": np.ones((2, 2), bool), "valid": np.bool_(True)} for i in range(2)]
     batch = pad_batch(examples, 2)
     assert batch["valid"].tolist() == [True, True] and batch["index"].tolist() == [0, 1]
+    padded = pad_batch(examples[:1], 3)
+    assert padded["valid"].tolist() == [True, False, False] and padded["index"].tolist() == [0, -1, -1]
+    assert not padded["mask"][1:].any()
+
+
+def test_shard_indices_pad_every_shard_to_the_longest():
+    assert [shard_indices(7, k, 3) for k in range(3)] == [[0, 3, 6], [1, 4, PAD_INDEX], [2, 5, PAD_INDEX]]
+    assert shard_indices(6, 1, 2) == [1, 3, 5] and shard_indices(2, 2, 3) == [PAD_INDEX]
+    assert shard_indices(5) == list(range(5))
 
 
 def test_shuffle_is_deterministic_and_new_each_epoch(subset):
@@ -111,7 +120,9 @@ def test_shuffle_is_deterministic_and_new_each_epoch(subset):
 
 @pytest.mark.parametrize("shuffle", [False, True])
 def test_shards_are_disjoint_and_cover_everything(subset, shuffle):
-    shards = [indices(make_dataset(subset, config(shuffle=shuffle), k, 3)) for k in range(3)]
+    batches = [list(make_dataset(subset, config(shuffle=shuffle, batch_size=2), k, 3)) for k in range(3)]
+    assert [len(b) for b in batches] == [2, 2, 2]  # 3 rows each, the short shards padded
+    shards = [indices(b) for b in batches]
     assert [len(s) for s in shards] == [3, 2, 2]
     assert sorted(sum(shards, [])) == list(range(N))
     if not shuffle:
@@ -135,14 +146,44 @@ def test_state_restore_continues_with_the_same_batches(subset):
             np.testing.assert_array_equal(a[key], b[key])
 
 
-def test_broken_samples_are_dropped_and_counted_once(tmp_path):
+def test_broken_samples_become_placeholder_rows_counted_once(tmp_path):
     subset = open_subset(_build(tmp_path, broken=True), "openx_train")
-    source = SubsetSource(subset)
-    assert len(source) == N and source[BROKEN] is None and source[0]["index"] == 0
+    reader = RowReader(subset, SIZE)
+    placeholder = reader(BROKEN)
+    assert placeholder["index"] == PAD_INDEX and not placeholder["valid"] and not placeholder["image"].any()
+    assert placeholder["image"].shape == (SIZE, SIZE, 3) and placeholder["mask"].shape == (SIZE, SIZE)
+    assert reader(0)["index"] == 0 and reader(0)["valid"]
     batches = list(make_dataset(subset, config(num_epochs=2)))
     assert indices(batches) == [i for i in range(N) if i != BROKEN] * 2
-    assert len(batches) == 4 and batches[-1]["valid"].tolist() == [True, True, True]
+    assert len(batches) == 5  # 14 rows in batches of 3: the broken rows are kept as placeholders
+    rows = np.concatenate([b["index"] for b in batches])
+    assert rows.tolist()[:N] == [0, 1, 2, 3, PAD_INDEX, 5, 6]
     assert subset.skips.counts == {"unreadable image": 1}
+
+
+def test_two_shards_with_a_broken_sample_run_the_same_batches(tmp_path):
+    subset = open_subset(_build(tmp_path, broken=True), "openx_train")  # 7 samples, one broken
+    for cfg in (config(batch_size=2), config(batch_size=2, shuffle=True, seed=1, drop_remainder=True)):
+        shards = [list(make_dataset(subset, cfg, k, 2)) for k in range(2)]
+        assert len(shards[0]) == len(shards[1]) == 2  # 4 rows each: 0 2 4 6 / 1 3 5 pad
+        assert all(b["image"].shape == (2, SIZE, SIZE, 3) for shard in shards for b in shard)
+        assert sorted(indices(shards[0]) + indices(shards[1])) == [i for i in range(N) if i != BROKEN]
+
+
+def test_image_transform_replaces_the_resize_but_not_the_masks(subset, tmp_path):
+    def transform(image):
+        return cv2.resize(image, (2 * SIZE, 2 * SIZE), interpolation=cv2.INTER_AREA).astype(np.float32) / 255
+
+    (batch, *_) = make_dataset(subset, config(), image_transform=transform)
+    assert batch["image"].shape == (3, 2 * SIZE, 2 * SIZE, 3) and batch["image"].dtype == np.float32
+    np.testing.assert_allclose(batch["image"][1], transform(read_image(subset.samples[1].image_path)))
+    expected_mask = cv2.resize(subset.load(1).mask.astype(np.uint8), (SIZE, SIZE), interpolation=cv2.INTER_NEAREST) > 0
+    np.testing.assert_array_equal(batch["mask"][1], expected_mask)
+    broken = open_subset(_build(tmp_path, broken=True), "openx_train")
+    rows = next(iter(make_dataset(broken, config(batch_size=N), image_transform=transform)))
+    assert rows["image"].dtype == np.float32 and not rows["image"][BROKEN].any() and not rows["valid"][BROKEN]
+    with pytest.raises(ValueError, match="image_transform gave"):
+        list(make_dataset(subset, config(), image_transform=lambda image: image))  # not a fixed size
 
 
 def test_worker_processes_give_the_same_batches(subset):

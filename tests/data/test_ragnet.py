@@ -191,6 +191,27 @@ def test_dict_layout_with_class_ids_on_an_instance_map(tmp_path):
     assert (cup.sample.object_class, bottle.sample.object_class) == ("cup", "bottle")
 
 
+def test_numpy_paths_and_ids_read_as_plain_values(tmp_path):
+    """Index pickles written from NumPy data: np.str_ paths, np.int64 ids, arrays of both."""
+    label = np.zeros((H, W), np.uint8)
+    label[1:5, 1:5] = 7
+    make_pair(tmp_path, "scene", label)
+    write_pickle(tmp_path, "graspnet_train.pkl", [{
+        "frame_path": np.str_("img/scene.jpg"), "mask_path": np.str_("mask/scene.png"),
+        "task_object_class": np.str_("cup"), "graspnet_object_id": np.int64(7),
+    }])
+    write_pickle(tmp_path, "graspnet_test_seen_val.pkl", {
+        "images": {np.str_("0"): np.array(["img/scene.jpg"])}, "labels": {np.str_("0"): np.array(["mask/scene.png"])},
+        "class_names": {np.str_("0"): np.array(["cup"], dtype=object)}, "class_ids": {np.str_("0"): np.array([7])},
+    })
+    for name in ("graspnet_train", "graspnet_seen"):
+        subset = open_subset(tmp_path, name)
+        (sample,) = subset.samples
+        assert type(sample.class_id) is int and sample.class_id == 7 and type(sample.object_class) is str
+        assert sample.sample_id == "mask__scene__id7" and subset.skips.total == 0
+        np.testing.assert_array_equal(subset.load(0).mask, label == 7)
+
+
 def test_synthetic_dict_layout(tmp_path):
     make_pair(tmp_path, "a")
     depth, camera, _ = write_depth_and_camera(tmp_path, "a", np.full((H, W), 800), 0.002)

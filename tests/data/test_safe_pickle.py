@@ -1,9 +1,14 @@
-"""The restricted unpickler: plain data loads, every global is refused before anything runs."""
+"""The restricted unpickler: plain data and NumPy values load, every other global is refused
+before anything runs."""
 
 from __future__ import annotations
 
+import collections
+import io
+import pathlib
 import os
 import pickle
+import types
 
 import numpy as np
 import pytest
@@ -70,10 +75,153 @@ def test_malicious_pickle_is_refused_without_side_effect(tmp_path, payload, refu
     assert not marker.exists()
 
 
-def test_objects_needing_a_class_are_refused(tmp_path):
-    path = _write(tmp_path / "array.pkl", pickle.dumps({"ids": np.arange(3)}))
-    with pytest.raises(DataError, match="refused to load global numpy"):
+@pytest.mark.parametrize("value", [collections.OrderedDict(a=1), pathlib.PurePosixPath("a")],
+                         ids=["OrderedDict", "PurePosixPath"])
+def test_other_classes_are_refused(tmp_path, value):
+    path = _write(tmp_path / "object.pkl", pickle.dumps({"x": value}))
+    with pytest.raises(DataError, match="refused to load global (collections|pathlib)"):
         load_pickle(path)
+
+
+# --------------------------------------------------------------------------------------------
+# NumPy values, as NumPy 2.x (numpy._core) and NumPy 1.x (numpy.core) pickle them
+
+NUMPY_VALUES = {
+    "graspnet_object_id": np.int64(7),
+    "frame_path": np.str_("data/graspnet/scene_0001/rgb/0000.png"),
+    "ids": np.array([3, 5, 9], np.int32),
+    "matrix": np.arange(6, dtype=np.float32).reshape(2, 3),
+    "fortran": np.asfortranarray(np.arange(6, dtype=np.int16).reshape(2, 3)),
+    "big_endian": np.arange(3, dtype=">u4"),
+    "paths": np.array(["a.jpg", "bb.jpg"]),
+    "mixed": np.array(["x", 3, np.float64(0.5), [1, 2]], dtype=object),
+    "flags": [np.bool_(True), np.uint8(200), np.float16(1.5), np.complex64(1 - 2j), np.bytes_(b"raw"), np.array(4)],
+    np.str_("mug"): [np.int64(1)],
+}
+EXPECTED = {
+    "graspnet_object_id": 7,
+    "frame_path": "data/graspnet/scene_0001/rgb/0000.png",
+    "ids": [3, 5, 9],
+    "matrix": [[0.0, 1.0, 2.0], [3.0, 4.0, 5.0]],
+    "fortran": [[0, 1, 2], [3, 4, 5]],
+    "big_endian": [0, 1, 2],
+    "paths": ["a.jpg", "bb.jpg"],
+    "mixed": ["x", 3, 0.5, [1, 2]],
+    "flags": [True, 200, 1.5, 1 - 2j, b"raw", 4],
+    "mug": [1],
+}
+
+
+def _plain_types(value):
+    """The types of a loaded value, all the way down (so np.int64 == 7 cannot pass for 7)."""
+    if isinstance(value, dict):
+        return {type(k).__name__: _plain_types(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain_types(v) for v in value]
+    return type(value).__name__
+
+
+class _NumPy1Pickler(pickle._Pickler):
+    """Writes NumPy 2's globals under NumPy 1.x's module names, as NumPy 1.x wrote them."""
+
+    def save_global(self, obj, name=None):
+        name = name or obj.__qualname__
+        module = pickle.whichmodule(obj, name)
+        if not module.startswith("numpy._core"):
+            return super().save_global(obj, name)
+        self.save(module.replace("numpy._core", "numpy.core", 1))
+        self.save(name)
+        self.write(pickle.STACK_GLOBAL)
+        self.memoize(obj)
+
+    dispatch = {**pickle._Pickler.dispatch, types.FunctionType: save_global}  # _frombuffer is a Python function
+
+
+def _numpy1_pickle(value, protocol: int) -> bytes:
+    if protocol == 3:  # GLOBAL opcodes name "module\nname\n" as text: the rename is a byte swap
+        data = pickle.dumps(value, protocol=3).replace(b"numpy._core", b"numpy.core")
+    else:
+        buffer = io.BytesIO()
+        _NumPy1Pickler(buffer, protocol=protocol).dump(value)
+        data = buffer.getvalue()
+    return data
+
+
+@pytest.mark.parametrize("protocol", [3, 4, 5])
+def test_numpy_values_load_as_plain_python(tmp_path, protocol):
+    data = pickle.dumps(NUMPY_VALUES, protocol=protocol)
+    assert b"numpy._core.multiarray" in data
+    loaded = load_pickle(_write(tmp_path / "numpy2.pkl", data))
+    assert loaded == EXPECTED
+    assert _plain_types(loaded) == _plain_types(EXPECTED)
+
+
+@pytest.mark.parametrize("protocol", [3, 4, 5])
+def test_numpy1_module_names_load_the_same_values(tmp_path, protocol):
+    data = _numpy1_pickle(NUMPY_VALUES, protocol)
+    assert b"numpy.core.multiarray" in data and b"numpy._core" not in data
+    assert (b"numpy.core.numeric" in data) == (protocol == 5)  # protocol 5 arrays use _frombuffer
+    loaded = load_pickle(_write(tmp_path / "numpy1.pkl", data))
+    assert loaded == EXPECTED and _plain_types(loaded) == _plain_types(EXPECTED)
+
+
+def test_shared_and_nested_numpy_values_keep_their_structure(tmp_path):
+    shared = [np.int64(1)]
+    loaded = load_pickle(_write(tmp_path / "shared.pkl", pickle.dumps({"a": shared, "b": shared, "t": (np.arange(2),)})))
+    assert loaded == {"a": [1], "b": [1], "t": ([0, 1],)} and loaded["a"] is loaded["b"]
+
+
+def _forged_pickle(reduce_dtype) -> bytes:
+    """An int64 array whose dtype pickles as ``reduce_dtype()`` says."""
+
+    class Forger(pickle.Pickler):
+        def reducer_override(self, obj):
+            return reduce_dtype() if isinstance(obj, np.dtype) else NotImplemented
+
+    buffer = io.BytesIO()
+    Forger(buffer, protocol=4).dump(np.array([1, 2], np.int64))
+    return buffer.getvalue()
+
+
+def test_dtype_flags_in_the_pickle_are_ignored(tmp_path):
+    # Flags 63 claim the integers are object pointers; NumPy would dereference the bytes 1 and 2.
+    forged = _forged_pickle(lambda: (np.dtype, ("i8", False, True), (3, "<", None, None, None, -1, -1, 63)))
+    assert load_pickle(_write(tmp_path / "flags.pkl", forged)) == [1, 2]
+
+
+@pytest.mark.parametrize(
+    "data, message",
+    [
+        (pickle.dumps(np.datetime64("2024-01-01", "ns")), "refused NumPy dtype 'M8'"),
+        (pickle.dumps(np.zeros(2, [("a", "i4"), ("b", "f4")])), "refused NumPy dtype 'V8'"),
+        (pickle.dumps({"dtype": np.dtype("i8")}), "bare NumPy dtype"),
+        (pickle.dumps(np.arange(3), protocol=2), "refused to load global _codecs.encode"),
+        (b"cnumpy.core.multiarray\nsomething_else\n.", "refused to load global numpy.core.multiarray.something_else"),
+        (b"cnumpy\nload\n.", "refused to load global numpy.load"),
+        (b"cnumpy._core.multiarray\n_reconstruct\n(cnumpy\nndarray\n(I1000000000000\ntS'b'\ntR.",
+         "other than numpy.ndarray's own"),
+        (b"cnumpy\nndarray\n((I1000000000000\nttR.", "refused a call of numpy.ndarray"),
+        (_forged_pickle(lambda: (np.dtype, ("i8", False, True), "not a state")), "malformed state"),
+        (_forged_pickle(lambda: (np.dtype, ("i4", False, True), (3, "<", None, None, None, -1, -1, 0))),
+         "does not match its byte count"),
+    ],
+    ids=["datetime", "structured", "bare-dtype", "protocol-2", "other-multiarray", "numpy.load", "reconstruct-shape",
+         "ndarray-call", "dtype-state", "byte-count"],
+)
+def test_numpy_values_beyond_plain_data_are_refused(tmp_path, data, message):
+    path = _write(tmp_path / "numpy.pkl", data)
+    with pytest.raises(DataError, match=message) as err:
+        load_pickle(path)
+    assert str(err.value).startswith(str(path))
+
+
+def test_malicious_item_inside_an_object_array_is_refused(tmp_path):
+    marker = tmp_path / "side_effect_happened"
+    payload = np.array([{"frame_path": "a.jpg"}, _CallsSystem(marker)], dtype=object)
+    path = _write(tmp_path / "evil.pkl", pickle.dumps({"items": payload}))
+    with pytest.raises(DataError, match=f"refused to load global {os.system.__module__}.system"):
+        load_pickle(path)
+    assert not marker.exists()
 
 
 @pytest.mark.parametrize(

@@ -3,20 +3,11 @@
 from __future__ import annotations
 
 import dataclasses
-from pathlib import Path
 
-import cv2
 import numpy as np
 import pytest
 
-from affgrasp_jax.data.sample import AffordanceSample, LoadedSample
-from affgrasp_jax.eval.metrics import (
-    IoUAccumulator,
-    intersection_union,
-    mask_iou,
-    resize_nearest,
-    score_folder,
-)
+from affgrasp_jax.eval.metrics import IoUAccumulator, intersection_union, mask_iou, resize_nearest
 
 EPS = 1e-5  # the RAGNet convention's denominator guard
 
@@ -164,31 +155,3 @@ def test_unknown_convention_and_bad_masks():
         mask_iou(1, 2, "lisa")
     with pytest.raises(ValueError, match="pred must be 2-D"):
         intersection_union(np.ones((2, 2, 3), bool), np.ones((2, 2), bool))
-
-
-def _sample(sample_id, mask, subset="val"):
-    sample = AffordanceSample(
-        sample_id=sample_id,
-        subset=subset,
-        image_path=Path(f"{sample_id}.jpg"),
-        mask_path=Path(f"{sample_id}.png"),
-        object_class="knife",
-    )
-    return LoadedSample(sample=sample, image=np.zeros((*mask.shape, 3), np.uint8), mask=mask)
-
-
-def test_score_folder_counts_missing_and_unreadable_predictions(tmp_path):
-    gt = cols_mask((4, 8), 0, 3)  # 16 pixels
-    samples = [_sample(name, gt) for name in ("exact", "half", "absent", "broken")]
-    cv2.imwrite(str(tmp_path / "exact.png"), gt.astype(np.uint8) * 255)
-    cv2.imwrite(str(tmp_path / "half.png"), cols_mask((4, 8), 2, 5).astype(np.uint8))  # value 1
-    (tmp_path / "broken.png").write_bytes(b"not a png")
-    summary, records, missing = score_folder(tmp_path, samples, "visionreasoner")
-    assert missing == ["absent", "broken"]
-    # IoUs 1, 1/3, 0, 0; I = 16 + 8 = 24 over U = 16 + 24 + 16 + 16 = 72.
-    assert summary == {"val": {"gIoU": pytest.approx(1 / 3, rel=1e-15), "cIoU": 24 / 72,
-                               "count": 4, "failed": 2}}
-    assert [r["sample_id"] for r in records] == ["exact", "half", "absent", "broken"]
-    assert [r["failed"] for r in records] == [False, False, True, True]
-    summary, records, _ = score_folder(tmp_path, samples[:1], "ragnet", subset_name="mini")
-    assert list(summary) == ["mini"] and records[0]["subset"] == "mini"

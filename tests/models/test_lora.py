@@ -10,10 +10,9 @@ import numpy as np
 import pytest
 from flax import nnx
 
-from affgrasp_jax.config import preset
+from affgrasp_jax.config import ConfigError, preset
 from affgrasp_jax.models import lora
-from affgrasp_jax.models.qwen2_5_vl import TEXT_LORA_PATTERN, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs
-from affgrasp_jax.models.qwen2_5_vl.params import export_tensors
+from affgrasp_jax.models.qwen2_5_vl import TEXT_LORA_TARGET, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs
 
 PATTERN = r"(self_attn/(q_proj|v_proj)|attn/qkv)$"
 
@@ -35,8 +34,8 @@ def setup():
     model = Qwen2_5_VLForConditionalGeneration(cfg, rngs=nnx.Rngs(0))
     inputs = _inputs(cfg)
     base = _logits(model, inputs)
-    base_tensors = {k: np.asarray(v) for k, v in export_tensors(model).items()}
-    wrapped = lora.apply_lora(model, PATTERN, rank=4, alpha=8.0, rngs=nnx.Rngs(1))
+    base_tensors = model.checkpoint_tensors()
+    wrapped = lora.apply_lora(model, lora.LoraConfig(rank=4, alpha=8.0, target=PATTERN), rngs=nnx.Rngs(1))
     return model, inputs, base, base_tensors, wrapped
 
 
@@ -67,14 +66,30 @@ def test_pattern_selects_layers(setup):
 def test_text_pattern_wraps_every_decoder_projection():
     cfg = preset(Qwen2_5_VLConfig, "tiny")
     model = Qwen2_5_VLForConditionalGeneration(cfg, rngs=nnx.Rngs(0))
-    wrapped = lora.apply_lora(model, TEXT_LORA_PATTERN, rank=2, rngs=nnx.Rngs(1))
+    wrapped = lora.apply_lora(model, lora.LoraConfig(rank=2, target=TEXT_LORA_TARGET), rngs=nnx.Rngs(1))
     assert len(wrapped) == 7 * cfg.text.num_hidden_layers and all(p.startswith("model/layers/") for p in wrapped)
 
 
-def test_unknown_pattern_is_an_error():
-    model = nnx.Linear(3, 4, rngs=nnx.Rngs(0))
-    with pytest.raises(ValueError, match="matches no nnx.Linear"):
-        lora.apply_lora(nnx.Sequential(model), r"nothing_here", rngs=nnx.Rngs(0))
+def test_unknown_target_is_an_error_and_rank_zero_wraps_nothing():
+    model = nnx.Sequential(nnx.Linear(3, 4, rngs=nnx.Rngs(0)))
+    with pytest.raises(ConfigError, match="matches no nnx.Linear"):
+        lora.apply_lora(model, lora.LoraConfig(rank=2, target=r"nothing_here"), rngs=nnx.Rngs(0))
+    assert lora.apply_lora(model, lora.LoraConfig(rank=0, target=r"layers"), rngs=nnx.Rngs(0)) == []
+    assert not lora.lora_layers(model)
+
+
+def test_lora_config_is_one_description_for_both_models():
+    from affgrasp_jax.config import from_dict, to_dict
+    from affgrasp_jax.models.sam2 import lora_target
+
+    cfg = lora.LoraConfig(rank=8, alpha=16.0, dropout=0.05, target=lora_target(image_encoder=False))
+    assert from_dict(lora.LoraConfig, to_dict(cfg)) == cfg  # saved in a run config, read back the same
+    with pytest.raises(ConfigError, match="lora.target is empty"):
+        lora.LoraConfig(rank=4)
+    with pytest.raises(ConfigError, match="not a regex"):
+        lora.LoraConfig(rank=4, target="(")
+    with pytest.raises(ConfigError, match="lora.rank"):
+        lora.LoraConfig(rank=-1, target="x")
 
 
 def test_zero_initialised_adapters_leave_logits_unchanged(setup):
@@ -150,7 +165,7 @@ def test_remat_gives_the_same_gradients(setup):
 def test_remat_refuses_adapter_dropout():
     cfg = dataclasses.replace(preset(Qwen2_5_VLConfig, "tiny"), remat=True)
     model = Qwen2_5_VLForConditionalGeneration(cfg, rngs=nnx.Rngs(0))
-    lora.apply_lora(model, TEXT_LORA_PATTERN, rank=2, dropout=0.1, rngs=nnx.Rngs(1))
+    lora.apply_lora(model, lora.LoraConfig(rank=2, dropout=0.1, target=TEXT_LORA_TARGET), rngs=nnx.Rngs(1))
     with pytest.raises(ValueError, match="remat does not support layers with RNG state"):
         model(input_ids=np.asarray([[3, 4, 5]]))
 
@@ -158,7 +173,7 @@ def test_remat_refuses_adapter_dropout():
 def test_export_merges_adapters_under_the_base_names(setup):
     model, _, _, base_tensors, _ = setup
     _randomise_b(model, 40)
-    tensors = export_tensors(model)
+    tensors = model.checkpoint_tensors()
     assert set(tensors) == set(base_tensors)
     changed = [k for k in tensors if not np.array_equal(np.asarray(tensors[k]), base_tensors[k])]
     assert changed and all(k.endswith(("q_proj.weight", "v_proj.weight", "qkv.weight")) for k in changed)
@@ -168,7 +183,7 @@ def test_export_merges_adapters_under_the_base_names(setup):
 
 def test_dropout_only_in_train_mode():
     model = nnx.Sequential(nnx.Linear(8, 8, rngs=nnx.Rngs(0)))
-    lora.apply_lora(model, r"layers/0$", rank=2, alpha=2.0, dropout=0.5, rngs=nnx.Rngs(1))
+    lora.apply_lora(model, lora.LoraConfig(rank=2, alpha=2.0, dropout=0.5, target=r"layers/0$"), rngs=nnx.Rngs(1))
     _randomise_b(model, 50)
     x = jnp.ones((4, 8))
     eval_a, eval_b = model(x), model(x)

@@ -301,6 +301,12 @@ def test_jitted_core_is_usable_directly():
     for name, value in singles.items():
         np.testing.assert_array_equal(value, out[name], err_msg=name)
     assert np.asarray(rewards.criteria_matrix(parsed, targets, VR))[0, 0, 0] == 3
+    np.testing.assert_array_equal(rewards.score_parsed(parsed, targets, sizes, VR)["total"], [7.0, 1.0])
+    # arrays of different batches are refused before padding could make their shapes agree
+    with pytest.raises(AssertionError, match="prefix"):
+        rewards.score_parsed(parsed, encode_targets([[truth([1, 1, 9, 9], [5, 5])]] * 3), np.full((3, 2), 840.0), VR)
+    with pytest.raises(AssertionError):
+        rewards.score_parsed(parsed, targets, np.full((2, 3), 840.0), VR)
 
 
 def test_presets_and_config_checks():

@@ -1,49 +1,176 @@
-"""The shared loop pieces: metrics log, step timer, curve plot."""
+"""The shared run loop on a toy regression: logging, checkpoints, evaluation, resume, the non-finite guard."""
 
 from __future__ import annotations
 
-import math
+import logging
 
-import cv2
+import chex
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from affgrasp_jax.train.loop import MetricsLog, StepTimer, plot_curves, progress, read_metrics
+from affgrasp_jax import config as C
+from affgrasp_jax.errors import InputError
+from affgrasp_jax.train.checkpoint import Checkpointer
+from affgrasp_jax.train.loop import LoopConfig, TrainingError, check_loop, run_loop
+from affgrasp_jax.train.metrics import read_metrics
+from affgrasp_jax.train.optim import OptimConfig, guarded_update, make_optimizer
+
+STEPS = 12
 
 
-def test_metrics_log_appends_and_truncates_for_a_resume(tmp_path):
-    log = MetricsLog(tmp_path / "run" / "metrics.jsonl")
-    for step in range(1, 6):
-        log.write({"step": step, "loss": np.float32(1.0 / step)})
-    assert [r["step"] for r in read_metrics(log.path)] == [1, 2, 3, 4, 5]
-    assert read_metrics(log.path)[1]["loss"] == pytest.approx(0.5)
-    log.truncate_after(3)
-    log.write({"step": 4, "loss": 9.0})
-    assert [(r["step"], r["loss"]) for r in read_metrics(log.path)][-2:] == [(3, pytest.approx(1 / 3)), (4, 9.0)]
-    assert read_metrics(tmp_path / "absent.jsonl") == []
+class ListBatches:
+    """A resumable iterator over a fixed list (what the loop needs of a grain iterator)."""
+
+    def __init__(self, batches):
+        self.batches = batches
+        self.position = 0
+
+    def __next__(self):
+        batch = self.batches[self.position]
+        self.position += 1
+        return batch
+
+    def get_state(self):
+        return {"position": self.position}
+
+    def set_state(self, state):
+        self.position = state["position"]
 
 
-def test_step_timer_leaves_out_the_first_mark_and_the_compile_step():
-    timer = StepTimer()
-    assert math.isnan(timer.tick())
-    assert math.isnan(timer.mean())
-    for _ in range(3):
-        assert timer.tick() >= 0
-    assert len(timer.times) == 3
-    assert timer.mean() == pytest.approx(sum(timer.times[1:]) / 2)
+def batches(nan_at=()):
+    """Batches of y = x w* (w* = 1, -2, 0.5); the batches of steps ``nan_at`` (from 1) hold a NaN."""
+    rng = np.random.default_rng(0)
+    out = []
+    for step in range(1, STEPS + 1):
+        x = rng.normal(size=(8, 3)).astype(np.float32)
+        y = x @ np.array([1.0, -2.0, 0.5], np.float32)
+        if step in nan_at:
+            x[0, 0] = np.nan
+        out.append({"x": x, "y": y})
+    return ListBatches(out)
 
 
-def test_plot_writes_a_png_with_one_panel_per_present_key(tmp_path):
-    records = [{"step": s, "loss": 1 / s, "train_iou": s / 10} for s in range(1, 8)]
-    path = plot_curves(records, tmp_path / "curves.png", ["loss", "train_iou", "absent"], title="t")
-    image = cv2.imread(str(path))
-    assert image is not None and image.shape[1] > image.shape[0]  # two panels side by side
-    with pytest.raises(ValueError, match="nothing to plot"):
-        plot_curves(records, tmp_path / "none.png", ["absent"])
+@pytest.fixture(scope="module")
+def toy():
+    """``(step_fn, fresh state, schedule)`` of a linear regression trained with the shared optimizer."""
+    tx, schedule = make_optimizer(OptimConfig(learning_rate=0.05, warmup_steps=2), STEPS)
+
+    @jax.jit
+    def step(state, batch):
+        loss, grads = jax.value_and_grad(lambda w: jnp.mean((batch["x"] @ w - batch["y"]) ** 2))(state["w"])
+        w, opt_state, guard = guarded_update(tx, state["w"], state["opt_state"], grads, loss)
+        return {"w": w, "opt_state": opt_state}, {"loss": loss, **guard}
+
+    w = jnp.zeros(3)
+    return step, {"w": w, "opt_state": tx.init(w)}, schedule
 
 
-def test_progress_bar_starts_part_way():
-    bar = progress(10, initial=4)
-    bar.update(1)
-    assert bar.n == 5 and bar.total == 10
-    bar.close()
+class Evaluations:
+    def __init__(self):
+        self.calls = []
+
+    def __call__(self, step, state):
+        self.calls.append((step, np.asarray(state["w"])))
+
+
+def run(toy, out, cfg, data, **kwargs):
+    step, state, schedule = toy
+    return run_loop(cfg, step, state, data, out, schedule=schedule, **kwargs)
+
+
+def _without_time(records):
+    return [{k: v for k, v in r.items() if k != "step_s"} for r in records]
+
+
+CFG = LoopConfig(steps=STEPS, log_every=3, checkpoint_every=4, keep_checkpoints=5, eval_every=5)
+
+
+@pytest.fixture(scope="module")
+def clean_run(toy, tmp_path_factory):
+    out = tmp_path_factory.mktemp("clean")
+    evaluations = Evaluations()
+    return out, run(toy, out, CFG, batches(), evaluate=evaluations), evaluations
+
+
+def test_a_run_logs_checkpoints_and_evaluates_on_schedule(clean_run, toy):
+    out, result, evaluations = clean_run
+    records = read_metrics(out / "metrics.jsonl")
+    assert [r["step"] for r in records] == [3, 6, 9, 12]
+    assert set(records[0]) == {"step", "loss", "grad_norm", "skipped", "lr", "skipped_steps", "step_s"}
+    assert records[-1]["loss"] < 0.5 * records[0]["loss"]
+    assert records[0]["lr"] == pytest.approx(float(toy[2](2)))
+    assert all(r["skipped_steps"] == 0 for r in records)
+    with Checkpointer(out / "checkpoints", create=False) as ckpt:
+        assert ckpt.steps() == [4, 8, 12]
+    assert [s for s, _ in evaluations.calls] == [5, 10, 12]
+    np.testing.assert_array_equal(evaluations.calls[-1][1], np.asarray(result.state["w"]))
+    assert (result.step, result.stopped, result.skipped_steps) == (STEPS, False, 0)
+    assert result.mean_step_s is not None
+
+
+def test_stop_after_and_resume_equal_an_uninterrupted_run(clean_run, toy, tmp_path):
+    out, uninterrupted, _ = clean_run
+    evaluations = Evaluations()
+    stopped = run(toy, tmp_path, CFG, batches(), evaluate=evaluations, stop_after=6)
+    assert (stopped.step, stopped.stopped) == (6, True)
+    with Checkpointer(tmp_path / "checkpoints", create=False) as ckpt:
+        assert ckpt.steps() == [4, 6]
+    resumed = run(toy, tmp_path, CFG, batches(), evaluate=evaluations)
+    assert [s for s, _ in evaluations.calls] == [5, 10, 12]  # none repeated, none lost
+    chex.assert_trees_all_equal(resumed.state, uninterrupted.state)
+    assert _without_time(read_metrics(tmp_path / "metrics.jsonl")) == _without_time(read_metrics(out / "metrics.jsonl"))
+    again = run(toy, tmp_path, CFG, batches(), evaluate=evaluations)  # a finished run: no step, evaluated again
+    assert again.step == STEPS and [s for s, _ in evaluations.calls][-1] == STEPS
+    chex.assert_trees_all_equal(again.state, uninterrupted.state)
+
+
+def test_a_non_finite_batch_leaves_the_state_unchanged_and_is_counted(toy, tmp_path, caplog):
+    step, state, _ = toy
+    bad = batches(nan_at={1}).batches[0]
+    kept, metrics = step(state, bad)
+    assert float(metrics["skipped"]) == 1.0 and not np.isfinite(float(metrics["loss"]))
+    chex.assert_trees_all_equal(kept, state)
+
+    cfg = LoopConfig(steps=8, log_every=2, checkpoint_every=5)
+    with caplog.at_level(logging.WARNING, logger="affgrasp_jax.train.loop"):
+        result = run(toy, tmp_path, cfg, batches(nan_at={5}))
+    records = read_metrics(tmp_path / "metrics.jsonl")
+    assert [(r["step"], r["skipped_steps"]) for r in records] == [(2, 0), (4, 0), (6, 1), (8, 1)]
+    assert result.skipped_steps == 1 and np.all(np.isfinite(np.asarray(result.state["w"])))
+    assert "step 5: non-finite loss or gradient" in caplog.text
+    assert "its checkpoint is not written" in caplog.text
+    with Checkpointer(tmp_path / "checkpoints", create=False) as ckpt:
+        assert ckpt.steps() == [8]  # step 5's update was skipped: no checkpoint of it
+
+
+def test_non_finite_steps_in_a_row_stop_the_run_keeping_the_last_good_checkpoint(clean_run, toy, tmp_path):
+    out, uninterrupted, _ = clean_run
+    cfg = LoopConfig(steps=STEPS, log_every=3, checkpoint_every=2, keep_checkpoints=5, max_nonfinite=3)
+    with pytest.raises(TrainingError, match="steps 5-7: 3 non-finite .* the last good checkpoint is step 4"):
+        run(toy, tmp_path, cfg, batches(nan_at={5, 6, 7}))
+    assert issubclass(TrainingError, InputError)  # the command line reports it as one line
+    with Checkpointer(tmp_path / "checkpoints", create=False) as ckpt:
+        assert ckpt.steps() == [2, 4]
+        _, at_4, data = ckpt.restore(toy[1])
+    with Checkpointer(out / "checkpoints", create=False) as ckpt:
+        _, clean_at_4, _ = ckpt.restore(toy[1], step=4)
+    chex.assert_trees_all_equal(at_4, clean_at_4)
+    assert data == {"iterator": {"position": 4}, "skipped_steps": 0}
+
+    # the cause gone, the run resumes from step 4 and ends where a run without it ends
+    resumed = run(toy, tmp_path, cfg, batches())
+    chex.assert_trees_all_equal(resumed.state, uninterrupted.state)
+    assert resumed.skipped_steps == 0
+
+
+@pytest.mark.parametrize("field, value, message", [
+    ("steps", 0, "steps must be at least 1"),
+    ("checkpoint_every", 0, "checkpoint_every must be at least 1"),
+    ("max_nonfinite", 0, "max_nonfinite must be at least 1"),
+    ("eval_every", -1, "eval_every must be >= 0"),
+])
+def test_bad_loop_settings_are_named(field, value, message):
+    with pytest.raises(C.ConfigError, match=message):
+        check_loop(LoopConfig(**{"steps": 5, field: value}))

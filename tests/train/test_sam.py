@@ -1,10 +1,12 @@
-"""SAM 2 LoRA fine-tuning: prompts and jitter, a tiny run end to end, exact resume, export."""
+"""SAM 2 LoRA fine-tuning: prompts and jitter, the step's guard and checks, a tiny run end to end,
+exact resume, export. One ``SamTrainer`` (one compiled step, one predictor) serves the module."""
 
 from __future__ import annotations
 
 import dataclasses
 import json
 
+import chex
 import numpy as np
 import pytest
 import torch
@@ -13,9 +15,14 @@ from flax import nnx
 from safetensors.numpy import load_file
 
 from affgrasp_jax import config as C
-from affgrasp_jax.train.loop import read_metrics
-from affgrasp_jax.train.sam import (JitterConfig, SamTrainConfig, build_model, jitter, prepare_batch, prompt_targets,
-                                    split_trainable, train_sam)
+from affgrasp_jax.data.ragnet import open_subset
+from affgrasp_jax.errors import CheckpointError
+from affgrasp_jax.models.lora import split_trainable
+from affgrasp_jax.models.sam2.processing import Sam2Processor
+from affgrasp_jax.train.metrics import read_metrics
+from affgrasp_jax.train.sam import (JitterConfig, SamTrainConfig, SamTrainer, build_model, jitter, prepare_batch,
+                                    prompt_targets, train_batches, train_sam)
+from affgrasp_jax.train.sharding import place_batch
 
 
 @pytest.fixture(scope="module")
@@ -24,9 +31,14 @@ def cfg(synth_root) -> SamTrainConfig:
 
 
 @pytest.fixture(scope="module")
-def full_run(cfg, tmp_path_factory):
+def trainer(cfg) -> SamTrainer:
+    return SamTrainer(cfg)
+
+
+@pytest.fixture(scope="module")
+def full_run(cfg, trainer, tmp_path_factory):
     out = tmp_path_factory.mktemp("sam_full")
-    return out, train_sam(cfg, out)
+    return out, train_sam(cfg, out, trainer=trainer)
 
 
 @pytest.mark.parametrize("overrides, message", [
@@ -47,7 +59,7 @@ def test_bad_configs_are_named_before_anything_runs(overrides, message, tmp_path
 
 
 def test_a_missing_model_folder_is_a_clear_error(cfg, tmp_path):
-    with pytest.raises(C.ConfigError, match="config.json"):
+    with pytest.raises(CheckpointError, match="absent does not exist"):
         build_model(dataclasses.replace(cfg, model=str(tmp_path / "absent")))
 
 
@@ -120,7 +132,6 @@ def test_a_model_folder_is_loaded_and_gets_the_adapters(cfg, tmp_path):
     random_model = build_model(dataclasses.replace(cfg, seed=5, lora=dataclasses.replace(cfg.lora, rank=0)))
     random_model.save_pretrained(tmp_path / "base")
     model = build_model(dataclasses.replace(cfg, model=str(tmp_path / "base")))
-    assert model.config.lora == cfg.lora
     _, trainable, frozen = split_trainable(model)
     assert len(_flat(trainable)) == 2 * 21  # A and B of the decoder's 21 q/k/v projections
     loaded = {"/".join(map(str, p)): np.asarray(v.get_value()) for p, v in _flat(frozen)}
@@ -130,6 +141,51 @@ def test_a_model_folder_is_loaded_and_gets_the_adapters(cfg, tmp_path):
 
 def _flat(state):
     return nnx.to_flat_state(state)
+
+
+def _batch(cfg, step=1):
+    mask = np.zeros((cfg.image_size, cfg.image_size), bool)
+    mask[10:40, 20:60] = True
+    rows = {"image": np.full((cfg.batch_size, cfg.image_size, cfg.image_size, 3), 90, np.uint8),
+            "mask": np.stack([mask] * cfg.batch_size), "valid": np.ones(cfg.batch_size, bool)}
+    return prepare_batch(rows, cfg, step)
+
+
+def test_a_non_finite_batch_leaves_the_state_unchanged_and_is_counted(trainer, cfg):
+    state = trainer.initial_state()
+    batch = _batch(cfg)
+    batch["pixel_values"][0, 0, 5, 5] = np.nan
+    kept, metrics = trainer.step(state, place_batch(batch, trainer.mesh))
+    assert float(metrics["skipped"]) == 1.0 and not np.isfinite(float(metrics["loss"]))
+    chex.assert_trees_all_equal(kept, state)
+    moved, metrics = trainer.step(state, place_batch(_batch(cfg), trainer.mesh))
+    assert float(metrics["skipped"]) == 0.0
+    with pytest.raises(AssertionError):
+        chex.assert_trees_all_equal(moved["trainable"], state["trainable"])
+
+
+@pytest.mark.parametrize("key, change, message", [
+    ("input_boxes", lambda x: x[:, :1], "input_boxes"),
+    ("input_labels", lambda x: x.astype(np.float32), "input_labels"),
+    ("pixel_values", lambda x: x[:, :, :64], "pixel_values"),
+])
+def test_a_batch_of_another_shape_or_dtype_is_named_before_the_step(trainer, cfg, key, change, message):
+    batch = _batch(cfg)
+    batch[key] = change(batch[key])
+    with pytest.raises(ValueError, match=message):
+        trainer.step(trainer.initial_state(), batch)
+    with pytest.raises(ValueError, match="batch keys"):
+        trainer.step(trainer.initial_state(), {k: v for k, v in _batch(cfg).items() if k != "valid"})
+
+
+def test_training_pixels_are_the_inference_preprocessing_bit_for_bit(cfg):
+    subset = open_subset(cfg.data_root, cfg.train_subset)
+    batch = next(train_batches(cfg, subset, Sam2Processor(cfg.image_size)))
+    pixel_values = prepare_batch(batch, cfg, step=1)["pixel_values"]
+    processor = Sam2Processor(cfg.image_size)
+    for row, index in enumerate(batch["index"]):
+        want, _ = processor.preprocess([subset.load(int(index)).image])
+        np.testing.assert_array_equal(pixel_values[row], want[0], err_msg=f"sample {index}")
 
 
 def test_run_writes_metrics_curves_eval_and_config(full_run, cfg):
@@ -142,14 +198,17 @@ def test_run_writes_metrics_curves_eval_and_config(full_run, cfg):
     for when in ("before", "after"):
         assert evals[when]["count"] == 6 and 0 <= evals[when]["gIoU"] <= 1
     assert report["eval"] == evals and report["step"] == cfg.steps
+    assert set(report) == {"eval", "step", "steps", "mean_step_s", "model", "mesh", "trainable_parameters",
+                           "skipped_steps", "stopped", "seconds"}
+    assert not report["stopped"] and report["skipped_steps"] == 0
     assert C.from_dict(SamTrainConfig, C.load_file(out / "checkpoints" / "config.yaml")) == cfg
 
 
-def test_resume_equals_an_uninterrupted_run_bit_for_bit(full_run, cfg, tmp_path):
+def test_resume_equals_an_uninterrupted_run_bit_for_bit(full_run, cfg, trainer, tmp_path):
     out, _ = full_run
-    stopped = train_sam(cfg, tmp_path, stop_after=cfg.checkpoint_every)
+    stopped = train_sam(cfg, tmp_path, stop_after=cfg.checkpoint_every, trainer=trainer)
     assert stopped["stopped"] and stopped["step"] == cfg.checkpoint_every and not (tmp_path / "model").exists()
-    train_sam(cfg, tmp_path)
+    train_sam(cfg, tmp_path, trainer=trainer)
     # every logged number but the wall-clock step time
     assert _without_time(read_metrics(tmp_path / "metrics.jsonl")) == _without_time(read_metrics(out / "metrics.jsonl"))
     resumed, uninterrupted = load_file(tmp_path / "model" / "model.safetensors"), load_file(out / "model" / "model.safetensors")
@@ -169,15 +228,13 @@ def test_resuming_with_another_config_is_refused(full_run, cfg):
         train_sam(dataclasses.replace(cfg, steps=cfg.steps + 1), out)
 
 
-def test_a_corrupt_checkpoint_is_a_clear_error(cfg, tmp_path):
-    from affgrasp_jax.train.checkpoint import CheckpointError
-
-    train_sam(cfg, tmp_path, stop_after=cfg.checkpoint_every)
+def test_a_corrupt_checkpoint_is_a_clear_error(cfg, trainer, tmp_path):
+    train_sam(cfg, tmp_path, stop_after=cfg.checkpoint_every, trainer=trainer)
     for path in (tmp_path / "checkpoints" / str(cfg.checkpoint_every) / "state").rglob("*"):
         if path.is_file():
             path.write_bytes(b"")
     with pytest.raises(CheckpointError, match=f"checkpoint {cfg.checkpoint_every} .* cannot be restored"):
-        train_sam(cfg, tmp_path)
+        train_sam(cfg, tmp_path, trainer=trainer)
 
 
 def test_export_loads_in_transformers_with_the_trained_weights(full_run, cfg):

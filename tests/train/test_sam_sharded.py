@@ -13,7 +13,7 @@ import sys
 import textwrap
 
 from affgrasp_jax import config as C
-from affgrasp_jax.models.sam2.config import LoraConfig
+from affgrasp_jax.models.lora import LoraConfig
 from affgrasp_jax.train.sam import SamTrainConfig, build_model
 
 SCRIPT = textwrap.dedent(
@@ -26,9 +26,9 @@ SCRIPT = textwrap.dedent(
     from affgrasp_jax import config as C
     from affgrasp_jax.data.synthetic import generate
     from affgrasp_jax.train.checkpoint import Checkpointer
-    from affgrasp_jax.train.loop import read_metrics
-    from affgrasp_jax.train.sam import SamTrainConfig, build_model, init_state, train_sam
-    from affgrasp_jax.train.sharding import MeshConfig, build_mesh, state_shardings
+    from affgrasp_jax.train.metrics import read_metrics
+    from affgrasp_jax.train.sam import SamTrainConfig, SamTrainer, build_model, train_sam
+    from affgrasp_jax.train.sharding import MeshConfig, fsdp_shardings
 
     assert len(jax.devices()) == 8, jax.devices()
     out = Path(sys.argv[1])
@@ -44,21 +44,22 @@ SCRIPT = textwrap.dedent(
     with pytest.raises(C.ConfigError, match="batch_size 4 is not divisible by the data-parallel size 8"):
         train_sam(dataclasses.replace(split, batch_size=4), out / "refused")
 
-    # steps 1-2 on one device, resumed on the mesh for steps 3-4; and the mesh uninterrupted
+    # steps 1-2 on one device, resumed on the mesh for steps 3-4; and the mesh uninterrupted (one
+    # trainer, so one compile, for both mesh runs)
     assert train_sam(single, out / "resumed", stop_after=2)["mesh"] == {"data": 1, "fsdp": 1, "tensor": 1}
-    assert train_sam(split, out / "resumed")["mesh"] == {"data": 4, "fsdp": 2, "tensor": 1}
-    train_sam(split, out / "mesh")
+    on_mesh_trainer = SamTrainer(split)
+    assert train_sam(split, out / "resumed", trainer=on_mesh_trainer)["mesh"] == {"data": 4, "fsdp": 2, "tensor": 1}
+    train_sam(split, out / "mesh", trainer=on_mesh_trainer)
 
     # a checkpoint written on the mesh restores onto its shardings, equal to the one-device checkpoint
-    mesh = build_mesh(split.mesh, split.batch_size)
-    _, trainable, _, opt_state = init_state(build_model(split), split, mesh)
-    like = {"trainable": trainable, "opt_state": opt_state}
+    mesh = on_mesh_trainer.mesh
+    like = on_mesh_trainer.initial_state()
     with Checkpointer(out / "mesh" / "checkpoints", create=False) as ckpt:
         _, on_mesh, _ = ckpt.restore(like, step=2)
     with Checkpointer(out / "resumed" / "checkpoints", create=False) as ckpt:
         _, on_one, _ = ckpt.restore(like, step=2)
     shardings = [x.sharding for x in jax.tree.leaves(on_mesh)]
-    assert shardings == jax.tree.leaves(state_shardings(like, mesh))
+    assert shardings == jax.tree.leaves(fsdp_shardings(like, mesh))
     assert any("fsdp" in str(s.spec) for s in shardings) and len(shardings[0].device_set) == 8
     state_diff = max(float(np.abs(np.asarray(a) - np.asarray(b)).max())
                      for a, b in zip(jax.tree.leaves(on_mesh), jax.tree.leaves(on_one)))

@@ -11,6 +11,7 @@ import dataclasses
 from typing import Any
 
 from affgrasp_jax.config import ConfigError, register_preset
+from affgrasp_jax.models.dtypes import normalize_dtype_fields
 
 
 @dataclasses.dataclass(frozen=True)
@@ -63,7 +64,8 @@ class TextConfig:
 
 @dataclasses.dataclass(frozen=True)
 class Qwen2_5_VLConfig:
-    """The whole model; ``dtype`` is the compute dtype, ``param_dtype`` the stored weights' dtype.
+    """The whole model; ``dtype`` is the compute dtype, ``param_dtype`` the stored weights' dtype
+    (any spelling of a dtype is normalised to its name, e.g. ``jnp.bfloat16`` -> ``"bfloat16"``).
 
     ``remat`` recomputes each decoder layer's activations in the backward pass (gradient
     checkpointing) instead of keeping them: less memory for training, same numbers.
@@ -81,6 +83,7 @@ class Qwen2_5_VLConfig:
     remat: bool = False
 
     def __post_init__(self) -> None:
+        normalize_dtype_fields(self)
         validate(self)
 
 
@@ -105,9 +108,6 @@ def validate(cfg: Qwen2_5_VLConfig) -> None:
     bad = [i for i in v.fullatt_block_indexes if not 0 <= i < v.depth]
     if bad:
         raise ConfigError(f"vision.fullatt_block_indexes {bad} are outside depth {v.depth}")
-    for name in ("dtype", "param_dtype"):
-        if getattr(cfg, name) not in ("float32", "bfloat16", "float16"):
-            raise ConfigError(f"{name} {getattr(cfg, name)!r} is not one of float32, bfloat16, float16")
 
 
 def _rope(section: dict[str, Any]) -> dict[str, Any]:

@@ -9,7 +9,6 @@ Two ways to call it:
 
 from __future__ import annotations
 
-from pathlib import Path
 from typing import Any
 
 import jax
@@ -17,14 +16,18 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
 
-from .config import Qwen2_5_VLConfig
+from affgrasp_jax.models.hf_checkpoint import CheckpointFormat, Pretrained
+from affgrasp_jax.parallel.partition import QWEN2_5_VL_RULES
+
+from .config import Qwen2_5_VLConfig, from_hf_config, to_hf_config
+from .params import Qwen2_5_VLNameMap
 from .rope import get_rope_index
 from .text import KVCache, TextModel
 from .vision import VisionLayout, VisionTransformer, layout_as_arrays, vision_layout
 
 
-# LoRA targets (``lora.apply_lora``): every projection of the text decoder, the vision tower frozen
-TEXT_LORA_PATTERN = r"^model/layers/\d+/(self_attn/(q|k|v|o)_proj|mlp/(gate|up|down)_proj)$"
+# LoRA targets (``LoraConfig.target``): every projection of the text decoder, the vision tower frozen
+TEXT_LORA_TARGET = r"^model/layers/\d+/(self_attn/(q|k|v|o)_proj|mlp/(gate|up|down)_proj)$"
 
 
 @struct.dataclass
@@ -95,8 +98,15 @@ class LMHead(nnx.Module):
         return vocab_logits(hidden, self.weight[...])
 
 
-class Qwen2_5_VLForConditionalGeneration(nnx.Module):
-    """Qwen2.5-VL with the checkpoint's module tree: ``visual``, ``model`` (text), ``lm_head``."""
+class Qwen2_5_VLForConditionalGeneration(nnx.Module, Pretrained):
+    """Qwen2.5-VL with the checkpoint's module tree: ``visual``, ``model`` (text), ``lm_head``.
+
+    ``from_pretrained`` / ``save_pretrained`` read and write Hugging Face folders
+    (``models.hf_checkpoint``); sharded loads default to ``parallel.partition.QWEN2_5_VL_RULES``.
+    """
+
+    checkpoint_format = CheckpointFormat(from_hf=from_hf_config, to_hf=to_hf_config, name_map=Qwen2_5_VLNameMap,
+                                         rules=QWEN2_5_VL_RULES)
 
     def __init__(self, config: Qwen2_5_VLConfig, *, rngs: nnx.Rngs) -> None:
         self.config = config
@@ -161,31 +171,6 @@ class Qwen2_5_VLForConditionalGeneration(nnx.Module):
             hidden = hidden[:, -logits_to_keep:]
         logits = vocab_logits(hidden, self.model.embed_tokens.weight[...]) if self.lm_head is None else self.lm_head(hidden)
         return CausalLMOutput(logits=logits, hidden_states=all_hidden, cache=new_cache, rope_deltas=rope_deltas)
-
-    @classmethod
-    def from_pretrained(
-        cls,
-        folder: str | Path,
-        dtype: str | None = None,
-        mesh: jax.sharding.Mesh | None = None,
-        *,
-        param_dtype: str | None = None,
-        rules: Any = None,
-    ) -> "Qwen2_5_VLForConditionalGeneration":
-        """Loads a Hugging Face checkpoint folder; ``dtype`` sets compute and (unless given) param dtype.
-
-        With a ``mesh`` every tensor is placed straight onto its sharding from the partition
-        ``rules`` (default: ``parallel.partition.QWEN2_5_VL_RULES``).
-        """
-        from .params import load_pretrained
-
-        return load_pretrained(cls, folder, dtype=dtype, param_dtype=param_dtype, mesh=mesh, rules=rules)
-
-    def save_pretrained(self, folder: str | Path, *, max_shard_bytes: int = 4 << 30) -> None:
-        """Writes ``config.json`` and safetensors (sharded with an index past ``max_shard_bytes``), LoRA merged."""
-        from .params import save_pretrained
-
-        save_pretrained(self, folder, max_shard_bytes=max_shard_bytes)
 
 
 def forward(graphdef: nnx.GraphDef, *states: nnx.State, **inputs: Any) -> CausalLMOutput:

@@ -8,11 +8,12 @@ decoder) so a checkpoint's ``config.json`` reads into them field by field, and
 from __future__ import annotations
 
 import dataclasses
-import json
 from pathlib import Path
 from typing import Any
 
 from affgrasp_jax.config import ConfigError, register_preset
+from affgrasp_jax.models.dtypes import normalize_dtype_fields
+from affgrasp_jax.models.hf_checkpoint import read_config
 
 
 @dataclasses.dataclass(frozen=True)
@@ -83,25 +84,22 @@ class MaskDecoderConfig:
 
 
 @dataclasses.dataclass(frozen=True)
-class LoraConfig:
-    """LoRA adapters on the attention q/k/v projections; ``rank`` 0 means none."""
-
-    rank: int = 0
-    alpha: float = 16.0
-    image_encoder: bool = False
-    mask_decoder: bool = True
-
-
-@dataclasses.dataclass(frozen=True)
 class Sam2Config:
-    """The whole image model: ``vision``, ``prompt_encoder``, ``mask_decoder`` and ``lora``."""
+    """The whole image model: ``vision``, ``prompt_encoder`` and ``mask_decoder``.
+
+    ``dtype`` is the compute dtype, ``param_dtype`` the stored weights' dtype (as in
+    ``Qwen2_5_VLConfig``); any spelling of a dtype is normalised to its name. LoRA adapters are
+    not part of the architecture: ``models.lora.apply_lora`` adds them (targets: ``lora_target``).
+    """
 
     vision: VisionConfig = VisionConfig()
     prompt_encoder: PromptEncoderConfig = PromptEncoderConfig()
     mask_decoder: MaskDecoderConfig = MaskDecoderConfig()
-    lora: LoraConfig = LoraConfig()
+    dtype: str = "float32"
+    param_dtype: str = "float32"
 
     def __post_init__(self) -> None:
+        normalize_dtype_fields(self)
         validate(self)
 
 
@@ -144,10 +142,6 @@ def validate(cfg: Sam2Config) -> None:
         raise ConfigError("prompt_encoder, mask_decoder and fpn hidden sizes must be equal")
     if md.hidden_size % 8 or (md.hidden_size // md.attention_downsample_rate) % md.num_attention_heads:
         raise ConfigError("mask_decoder.hidden_size must be a multiple of 8 and fit the attention heads")
-    if cfg.lora.rank < 0:
-        raise ConfigError("lora.rank must be >= 0")
-    if cfg.lora.rank and not (cfg.lora.image_encoder or cfg.lora.mask_decoder):
-        raise ConfigError("lora.rank > 0 needs lora.image_encoder or lora.mask_decoder")
 
 
 def for_image_size(cfg: Sam2Config, image_size: int) -> Sam2Config:
@@ -172,17 +166,20 @@ def _hiera(embed: int, heads: int, blocks: tuple[int, ...], global_blocks: tuple
     return Sam2Config(vision=VisionConfig(backbone=backbone, backbone_channel_list=tuple(reversed(dims))))
 
 
-register_preset(Sam2Config, "tiny")(lambda: _hiera(96, 1, (1, 2, 7, 2), (5, 7, 9)))
-register_preset(Sam2Config, "small")(lambda: _hiera(96, 1, (1, 2, 11, 2), (7, 10, 13)))
-register_preset(Sam2Config, "base-plus")(
+# The released image encoders, by the names of the sam2.1-hiera-* checkpoints.
+register_preset(Sam2Config, "hiera-tiny")(lambda: _hiera(96, 1, (1, 2, 7, 2), (5, 7, 9)))
+register_preset(Sam2Config, "hiera-small")(lambda: _hiera(96, 1, (1, 2, 11, 2), (7, 10, 13)))
+register_preset(Sam2Config, "hiera-base-plus")(
     lambda: _hiera(112, 2, (2, 3, 16, 3), (12, 16, 20), background=(14, 14))
 )
-register_preset(Sam2Config, "large")(
+register_preset(Sam2Config, "hiera-large")(
     lambda: _hiera(144, 2, (2, 6, 36, 4), (23, 33, 43), windows=(8, 4, 16, 8))
 )
 
 
-def _tiny_test() -> Sam2Config:
+@register_preset(Sam2Config, "tiny")
+def tiny() -> Sam2Config:
+    """A test-size model (128-pixel input), as Qwen2.5-VL's ``tiny``."""
     # Small enough for unit tests, yet it exercises windows with padding (window 6 on an 8 x 8
     # map), global blocks, all three query-pooling stages and the FPN top-down path.
     backbone = HieraConfig(
@@ -199,8 +196,6 @@ def _tiny_test() -> Sam2Config:
         mask_decoder=MaskDecoderConfig(hidden_size=32, mlp_dim=64, num_attention_heads=2, iou_head_hidden_dim=32),
     )
 
-
-register_preset(Sam2Config, "tiny-test")(_tiny_test)
 
 
 # --------------------------------------------------------------------------------------------
@@ -252,14 +247,8 @@ def from_hf_config(data: dict[str, Any]) -> Sam2Config:
 
 
 def read_hf_config(folder: str | Path) -> Sam2Config:
-    """``from_hf_config`` of ``folder/config.json``."""
-    path = Path(folder) / "config.json"
-    try:
-        return from_hf_config(json.loads(path.read_text()))
-    except OSError as err:
-        raise ConfigError(f"{path}: {err.strerror or err}") from err
-    except json.JSONDecodeError as err:
-        raise ConfigError(f"{path} does not parse: {err}") from err
+    """The config of a checkpoint folder's ``config.json`` (a ``CheckpointError`` naming what is wrong)."""
+    return read_config(folder, from_hf_config)
 
 
 def _listify(value: Any) -> Any:
@@ -283,5 +272,5 @@ def to_hf_config(cfg: Sam2Config) -> dict[str, Any]:
                   if float(cfg.prompt_encoder.scale).is_integer() else cfg.prompt_encoder.scale)
     decoder = dataclasses.asdict(cfg.mask_decoder)
     decoder.update(model_type="sam2_mask_decoder", hidden_act="gelu")
-    return {"architectures": ["Sam2Model"], "model_type": "sam2", "vision_config": vision,
+    return {"architectures": ["Sam2Model"], "model_type": "sam2", "dtype": cfg.param_dtype, "vision_config": vision,
             "prompt_encoder_config": prompt, "mask_decoder_config": decoder, "initializer_range": 0.02}

@@ -6,6 +6,8 @@ pooling stage the queries are max-pooled (stride 2), halving the map and doublin
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -38,9 +40,10 @@ def window_unpartition(windows: jax.Array, window: int, padded: tuple[int, int],
 class MultiScaleAttention(nnx.Module):
     """Attention with a fused ``qkv`` projection and optional query pooling."""
 
-    def __init__(self, rngs: nnx.Rngs, dim: int, dim_out: int, num_heads: int, query_stride: int | None):
-        self.qkv = linear(rngs, dim, 3 * dim_out)
-        self.proj = linear(rngs, dim_out, dim_out)
+    def __init__(self, dim: int, dim_out: int, num_heads: int, query_stride: int | None, *, dtype: Any,
+                 param_dtype: Any, rngs: nnx.Rngs):
+        self.qkv = linear(dim, 3 * dim_out, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.proj = linear(dim_out, dim_out, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.num_heads = num_heads
         self.query_stride = query_stride
         self.scale = (dim_out // num_heads) ** -0.5
@@ -61,7 +64,9 @@ class MultiScaleAttention(nnx.Module):
 class MultiScaleBlock(nnx.Module):
     """One Hiera block: (windowed) attention with a residual, then an MLP with a residual."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: HieraConfig, stage: int, index_in_stage: int, block: int):
+    def __init__(self, cfg: HieraConfig, stage: int, index_in_stage: int, block: int, *, dtype: Any,
+                 param_dtype: Any, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         first_of_stage = stage > 0 and index_in_stage == 0
         self.dim = cfg.embed_dim_per_stage[stage - 1] if first_of_stage else cfg.embed_dim_per_stage[stage]
         self.dim_out = cfg.embed_dim_per_stage[stage]
@@ -70,14 +75,13 @@ class MultiScaleBlock(nnx.Module):
         self.query_stride = (
             cfg.query_stride if first_of_stage and stage <= cfg.num_query_pool_stages else None
         )
-        self.layer_norm1 = layer_norm(rngs, self.dim, cfg.layer_norm_eps)
-        self.attn = MultiScaleAttention(rngs, self.dim, self.dim_out, cfg.num_attention_heads_per_stage[stage],
-                                        self.query_stride)
-        self.layer_norm2 = layer_norm(rngs, self.dim_out, cfg.layer_norm_eps)
-        self.mlp = FeedForward(rngs, self.dim_out, int(self.dim_out * cfg.mlp_ratio), self.dim_out, 2,
-                               activation=gelu)
+        self.layer_norm1 = layer_norm(self.dim, cfg.layer_norm_eps, **kw)
+        self.attn = MultiScaleAttention(self.dim, self.dim_out, cfg.num_attention_heads_per_stage[stage],
+                                        self.query_stride, **kw)
+        self.layer_norm2 = layer_norm(self.dim_out, cfg.layer_norm_eps, **kw)
+        self.mlp = FeedForward(self.dim_out, int(self.dim_out * cfg.mlp_ratio), self.dim_out, 2, activation=gelu, **kw)
         if self.dim != self.dim_out:
-            self.proj = linear(rngs, self.dim, self.dim_out)
+            self.proj = linear(self.dim, self.dim_out, **kw)
 
     def __call__(self, x: jax.Array) -> jax.Array:
         residual = x
@@ -105,40 +109,41 @@ class MultiScaleBlock(nnx.Module):
 class PatchEmbeddings(nnx.Module):
     """The strided stem convolution (``projection``), NCHW pixels in, NHWC features out."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: HieraConfig):
-        self.projection = conv(rngs, cfg.num_channels, cfg.hidden_size, cfg.patch_kernel_size,
-                               cfg.patch_stride, cfg.patch_padding)
+    def __init__(self, cfg: HieraConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        self.projection = conv(cfg.num_channels, cfg.hidden_size, cfg.patch_kernel_size, cfg.patch_stride,
+                               cfg.patch_padding, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
     def __call__(self, pixel_values: jax.Array) -> jax.Array:
-        x = jnp.transpose(pixel_values, (0, 2, 3, 1)).astype(self.projection.kernel.dtype)
-        return self.projection(x)
+        return self.projection(jnp.transpose(pixel_values, (0, 2, 3, 1)))
 
 
 class HieraBackbone(nnx.Module):
     """Patch embedding + position embeddings + blocks; returns the output of every stage."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: HieraConfig):
-        self.patch_embed = PatchEmbeddings(rngs, cfg)
+    def __init__(self, cfg: HieraConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.patch_embed = PatchEmbeddings(cfg, **kw)
         bh, bw = cfg.window_positional_embedding_background_size
         window = cfg.window_size_per_stage[0]
-        self.pos_embed = nnx.Param(jnp.zeros((1, cfg.hidden_size, bh, bw)))
-        self.pos_embed_window = nnx.Param(jnp.zeros((1, cfg.hidden_size, window, window)))
+        self.pos_embed = nnx.Param(jnp.zeros((1, cfg.hidden_size, bh, bw), param_dtype))
+        self.pos_embed_window = nnx.Param(jnp.zeros((1, cfg.hidden_size, window, window), param_dtype))
+        self.dtype = dtype
         self.stage_ends = tuple(int(e) for e in np.cumsum(cfg.blocks_per_stage) - 1)
         blocks, block = [], 0
         for stage, count in enumerate(cfg.blocks_per_stage):
             for index in range(count):
-                blocks.append(MultiScaleBlock(rngs, cfg, stage, index, block))
+                blocks.append(MultiScaleBlock(cfg, stage, index, block, **kw))
                 block += 1
         self.blocks = nnx.List(blocks)
 
     def position_embedding(self, h: int, w: int) -> jax.Array:
         """Background embedding resized bicubically to ``(h, w)`` plus the tiled window embedding."""
-        background = self.pos_embed[...][0]  # (c, bh, bw)
+        background = self.pos_embed[...][0].astype(self.dtype)  # (c, bh, bw)
         dtype = background.dtype
         rows = jnp.asarray(bicubic_matrix(background.shape[1], h), dtype)
         cols = jnp.asarray(bicubic_matrix(background.shape[2], w), dtype)
         pos = jnp.einsum("yh,chw,xw->yxc", rows, background, cols)
-        window = jnp.transpose(self.pos_embed_window[...][0], (1, 2, 0))
+        window = jnp.transpose(self.pos_embed_window[...][0].astype(self.dtype), (1, 2, 0))
         reps = (h // window.shape[0], w // window.shape[1], 1)
         return pos + jnp.tile(window, reps)
 

@@ -1,7 +1,8 @@
 """Building blocks shared by the SAM 2 encoder and decoder.
 
 Modules keep transformers' attribute names so that a parameter's path here is its tensor name in
-a Hugging Face checkpoint (see ``params.py``). Layers Flax already has (``nnx.Linear``,
+a Hugging Face checkpoint (see ``params.py``). Every module takes its sizes, then ``dtype`` (compute)
+and ``param_dtype`` (stored weights) and ``rngs`` by keyword, as Flax's own layers do. Layers Flax already has (``nnx.Linear``,
 ``nnx.LayerNorm``, ``nnx.Conv``) are used as they are (products accumulating in float32, see
 ``affgrasp_jax.models.precision``); the few PyTorch layers without a Flax twin
 (``nn.Embedding``, ``nn.ConvTranspose2d`` with kernel = stride, raw tensors) store a ``weight`` in
@@ -12,7 +13,7 @@ from __future__ import annotations
 
 import functools
 import math
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -26,14 +27,16 @@ class Buffer(nnx.Variable):
     """A fixed tensor of the checkpoint (PyTorch buffer): loaded and saved, never trained."""
 
 
-def linear(rngs: nnx.Rngs, in_features: int, out_features: int) -> nnx.Linear:
+def linear(in_features: int, out_features: int, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs) -> nnx.Linear:
     """``nnx.Linear`` with bias, accumulating in float32; its kernel is ``(in, out)``, the transpose of PyTorch's weight."""
-    return nnx.Linear(in_features, out_features, rngs=rngs, dot_general=f32_accumulating_dot)
+    return nnx.Linear(in_features, out_features, dtype=dtype, param_dtype=param_dtype, rngs=rngs,
+                      dot_general=f32_accumulating_dot)
 
 
-def layer_norm(rngs: nnx.Rngs, features: int, eps: float) -> nnx.LayerNorm:
+def layer_norm(features: int, eps: float, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs) -> nnx.LayerNorm:
     """LayerNorm with the two-pass variance PyTorch uses (the one-pass form loses precision)."""
-    return nnx.LayerNorm(features, epsilon=eps, use_fast_variance=False, rngs=rngs)
+    return nnx.LayerNorm(features, epsilon=eps, use_fast_variance=False, dtype=dtype, param_dtype=param_dtype,
+                         rngs=rngs)
 
 
 def gelu(x: jax.Array) -> jax.Array:
@@ -42,10 +45,14 @@ def gelu(x: jax.Array) -> jax.Array:
 
 
 class Embedding(nnx.Module):
-    """Rows of ``weight`` ``(num, features)``, as ``nn.Embedding``."""
+    """Rows of ``weight`` ``(num, features)``, as ``nn.Embedding``; ``table()`` is it in the compute dtype."""
 
-    def __init__(self, num: int, features: int, rngs: nnx.Rngs):
-        self.weight = nnx.Param(jax.random.normal(rngs.params(), (num, features)))
+    def __init__(self, num: int, features: int, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        self.weight = nnx.Param(jax.random.normal(rngs.params(), (num, features), param_dtype))
+        self.dtype = dtype
+
+    def table(self) -> jax.Array:
+        return self.weight[...].astype(self.dtype)
 
 
 class ConvTranspose2x2(nnx.Module):
@@ -54,28 +61,30 @@ class ConvTranspose2x2(nnx.Module):
     ``weight`` keeps PyTorch's ``(in, out, 2, 2)`` layout; inputs and outputs are NHWC.
     """
 
-    def __init__(self, in_features: int, out_features: int, rngs: nnx.Rngs):
+    def __init__(self, in_features: int, out_features: int, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
         bound = 1.0 / math.sqrt(out_features * 4)
-        self.weight = nnx.Param(
-            jax.random.uniform(rngs.params(), (in_features, out_features, 2, 2), minval=-bound, maxval=bound)
-        )
-        self.bias = nnx.Param(jnp.zeros((out_features,)))
+        self.weight = nnx.Param(jax.random.uniform(rngs.params(), (in_features, out_features, 2, 2), param_dtype,
+                                                   minval=-bound, maxval=bound))
+        self.bias = nnx.Param(jnp.zeros((out_features,), param_dtype))
+        self.dtype = dtype
 
     def __call__(self, x: jax.Array) -> jax.Array:
         b, h, w, _ = x.shape
         # Non-overlapping kernel: a per-pixel matmul, then the 2 x 2 blocks are interleaved.
-        y = einsum("bhwi,ioyx->bhywxo", x, self.weight[...])
-        return y.reshape(b, 2 * h, 2 * w, -1) + self.bias[...]
+        y = einsum("bhwi,ioyx->bhywxo", x.astype(self.dtype), self.weight[...].astype(self.dtype))
+        return y.reshape(b, 2 * h, 2 * w, -1) + self.bias[...].astype(self.dtype)
 
 
 class FeedForward(nnx.Module):
     """transformers' ``Sam2FeedForward``: ``proj_in``, ``num_layers - 2`` hidden ``layers``, ``proj_out``."""
 
-    def __init__(self, rngs: nnx.Rngs, input_dim: int, hidden_dim: int, output_dim: int, num_layers: int,
-                 activation: Callable[[jax.Array], jax.Array] = jax.nn.relu, sigmoid_output: bool = False):
-        self.proj_in = linear(rngs, input_dim, hidden_dim)
-        self.layers = nnx.List([linear(rngs, hidden_dim, hidden_dim) for _ in range(num_layers - 2)])
-        self.proj_out = linear(rngs, hidden_dim, output_dim)
+    def __init__(self, input_dim: int, hidden_dim: int, output_dim: int, num_layers: int, *,
+                 activation: Callable[[jax.Array], jax.Array] = jax.nn.relu, sigmoid_output: bool = False,
+                 dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.proj_in = linear(input_dim, hidden_dim, **kw)
+        self.layers = nnx.List([linear(hidden_dim, hidden_dim, **kw) for _ in range(num_layers - 2)])
+        self.proj_out = linear(hidden_dim, output_dim, **kw)
         self.activation = activation
         self.sigmoid_output = sigmoid_output
 
@@ -131,9 +140,9 @@ def bicubic_matrix(in_size: int, out_size: int) -> np.ndarray:
     return matrix.astype(np.float32)
 
 
-def conv(rngs: nnx.Rngs, in_features: int, out_features: int, kernel: int, stride: int = 1,
-         padding: int = 0) -> nnx.Conv:
+def conv(in_features: int, out_features: int, kernel: int, stride: int = 1, padding: int = 0, *,
+         dtype: Any, param_dtype: Any, rngs: nnx.Rngs) -> nnx.Conv:
     """An NHWC ``nnx.Conv`` with PyTorch's symmetric integer padding, accumulating in float32."""
     return nnx.Conv(in_features, out_features, (kernel, kernel), strides=(stride, stride),
-                    conv_general_dilated=f32_accumulating_conv,
+                    conv_general_dilated=f32_accumulating_conv, dtype=dtype, param_dtype=param_dtype,
                     padding=((padding, padding), (padding, padding)), rngs=rngs)

@@ -13,6 +13,7 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
+import optax
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,13 +32,11 @@ class LossConfig:
 
 def sigmoid_focal_loss(logits: jax.Array, targets: jax.Array, alpha: float = 0.25,
                        gamma: float = 2.0) -> jax.Array:
-    """Mean focal loss over the last two (spatial) axes; ``alpha < 0`` turns the class balance off."""
-    prob = jax.nn.sigmoid(logits)
-    ce = jnp.logaddexp(0.0, logits) - logits * targets  # BCE with logits, stable
-    p_t = prob * targets + (1 - prob) * (1 - targets)
-    loss = ce * (1 - p_t) ** gamma if gamma else ce
-    if alpha >= 0:
-        loss = (alpha * targets + (1 - alpha) * (1 - targets)) * loss
+    """Mean focal loss over the last two (spatial) axes; ``alpha < 0`` turns the class balance off.
+
+    ``optax.sigmoid_focal_loss`` per pixel (SAM 2's ``alpha < 0`` is optax's ``alpha=None``).
+    """
+    loss = optax.sigmoid_focal_loss(logits, targets, alpha=None if alpha < 0 else alpha, gamma=gamma)
     return loss.mean(axis=(-2, -1))
 
 
@@ -90,7 +89,7 @@ def sam2_loss(pred_masks: jax.Array, iou_scores: jax.Array, object_score_logits:
     present = jnp.any(target_masks > 0, axis=(-2, -1)).astype(jnp.float32)  # (b, p)
     iou_part = iou.mean(axis=-1) if cfg.supervise_all_iou else pick(iou)
     score = object_score_logits.astype(jnp.float32)[..., 0]
-    objectness = jnp.logaddexp(0.0, score) - score * present  # BCE: SAM 2 uses focal with gamma 0, no alpha
+    objectness = optax.sigmoid_binary_cross_entropy(score, present)  # SAM 2: focal with gamma 0, no alpha
     count = jnp.maximum(valid.sum(), 1.0)
     parts = {
         "loss_mask": jnp.sum(pick(focal) * present * valid) / count,

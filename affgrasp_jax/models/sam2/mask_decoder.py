@@ -5,6 +5,8 @@ the IoU head and the object-score head. Image maps are NHWC; one row per (image,
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -20,13 +22,15 @@ _TORCH_LAYER_NORM_EPS = 1e-5  # ``nn.LayerNorm``'s default, used by the two-way 
 class Attention(nnx.Module):
     """Attention whose q/k/v project to ``hidden_size / downsample_rate`` channels."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: MaskDecoderConfig, downsample_rate: int | None = None):
+    def __init__(self, cfg: MaskDecoderConfig, downsample_rate: int | None = None, *, dtype: Any, param_dtype: Any,
+                 rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         rate = cfg.attention_downsample_rate if downsample_rate is None else downsample_rate
         internal = cfg.hidden_size // rate
-        self.q_proj = linear(rngs, cfg.hidden_size, internal)
-        self.k_proj = linear(rngs, cfg.hidden_size, internal)
-        self.v_proj = linear(rngs, cfg.hidden_size, internal)
-        self.o_proj = linear(rngs, internal, cfg.hidden_size)
+        self.q_proj = linear(cfg.hidden_size, internal, **kw)
+        self.k_proj = linear(cfg.hidden_size, internal, **kw)
+        self.v_proj = linear(cfg.hidden_size, internal, **kw)
+        self.o_proj = linear(internal, cfg.hidden_size, **kw)
         self.num_heads = cfg.num_attention_heads
         self.scale = (internal // cfg.num_attention_heads) ** -0.5
 
@@ -41,17 +45,19 @@ class Attention(nnx.Module):
 class TwoWayAttentionBlock(nnx.Module):
     """Token self-attention, tokens -> image, token MLP, image -> tokens."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: MaskDecoderConfig, skip_first_layer_pe: bool):
+    def __init__(self, cfg: MaskDecoderConfig, skip_first_layer_pe: bool, *, dtype: Any, param_dtype: Any,
+                 rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         c = cfg.hidden_size
-        self.self_attn = Attention(rngs, cfg, downsample_rate=1)
-        self.layer_norm1 = layer_norm(rngs, c, _TORCH_LAYER_NORM_EPS)
-        self.cross_attn_token_to_image = Attention(rngs, cfg)
-        self.layer_norm2 = layer_norm(rngs, c, _TORCH_LAYER_NORM_EPS)
+        self.self_attn = Attention(cfg, downsample_rate=1, **kw)
+        self.layer_norm1 = layer_norm(c, _TORCH_LAYER_NORM_EPS, **kw)
+        self.cross_attn_token_to_image = Attention(cfg, **kw)
+        self.layer_norm2 = layer_norm(c, _TORCH_LAYER_NORM_EPS, **kw)
         # The reference sizes this MLP's depth by ``num_hidden_layers``; kept for weight parity.
-        self.mlp = FeedForward(rngs, c, cfg.mlp_dim, c, cfg.num_hidden_layers)
-        self.layer_norm3 = layer_norm(rngs, c, _TORCH_LAYER_NORM_EPS)
-        self.layer_norm4 = layer_norm(rngs, c, _TORCH_LAYER_NORM_EPS)
-        self.cross_attn_image_to_token = Attention(rngs, cfg)
+        self.mlp = FeedForward(c, cfg.mlp_dim, c, cfg.num_hidden_layers, **kw)
+        self.layer_norm3 = layer_norm(c, _TORCH_LAYER_NORM_EPS, **kw)
+        self.layer_norm4 = layer_norm(c, _TORCH_LAYER_NORM_EPS, **kw)
+        self.cross_attn_image_to_token = Attention(cfg, **kw)
         self.skip_first_layer_pe = skip_first_layer_pe
 
     def __call__(self, queries: jax.Array, keys: jax.Array, query_pe: jax.Array,
@@ -73,11 +79,12 @@ class TwoWayAttentionBlock(nnx.Module):
 class TwoWayTransformer(nnx.Module):
     """``num_hidden_layers`` two-way blocks and a final tokens -> image attention."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: MaskDecoderConfig):
-        self.layers = nnx.List([TwoWayAttentionBlock(rngs, cfg, skip_first_layer_pe=i == 0)
+    def __init__(self, cfg: MaskDecoderConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.layers = nnx.List([TwoWayAttentionBlock(cfg, skip_first_layer_pe=i == 0, **kw)
                                 for i in range(cfg.num_hidden_layers)])
-        self.final_attn_token_to_image = Attention(rngs, cfg)
-        self.layer_norm_final_attn = layer_norm(rngs, cfg.hidden_size, _TORCH_LAYER_NORM_EPS)
+        self.final_attn_token_to_image = Attention(cfg, **kw)
+        self.layer_norm_final_attn = layer_norm(cfg.hidden_size, _TORCH_LAYER_NORM_EPS, **kw)
 
     def __call__(self, tokens: jax.Array, image: jax.Array, image_pe: jax.Array) -> tuple[jax.Array, jax.Array]:
         queries, keys = tokens, image
@@ -90,23 +97,25 @@ class TwoWayTransformer(nnx.Module):
 class MaskDecoder(nnx.Module):
     """Masks, IoU predictions and object-score logits for every (image, object) prompt set."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: MaskDecoderConfig):
+    def __init__(self, cfg: MaskDecoderConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         c = cfg.hidden_size
         self.num_mask_tokens = cfg.num_multimask_outputs + 1
-        self.iou_token = Embedding(1, c, rngs)
-        self.mask_tokens = Embedding(self.num_mask_tokens, c, rngs)
-        self.obj_score_token = Embedding(1, c, rngs)
-        self.transformer = TwoWayTransformer(rngs, cfg)
-        self.upscale_conv1 = ConvTranspose2x2(c, c // 4, rngs)
-        self.upscale_conv2 = ConvTranspose2x2(c // 4, c // 8, rngs)
-        self.upscale_layer_norm = layer_norm(rngs, c // 4, 1e-6)
-        self.output_hypernetworks_mlps = nnx.List([FeedForward(rngs, c, c, c // 8, 3)
+        self.iou_token = Embedding(1, c, **kw)
+        self.mask_tokens = Embedding(self.num_mask_tokens, c, **kw)
+        self.obj_score_token = Embedding(1, c, **kw)
+        self.transformer = TwoWayTransformer(cfg, **kw)
+        self.upscale_conv1 = ConvTranspose2x2(c, c // 4, **kw)
+        self.upscale_conv2 = ConvTranspose2x2(c // 4, c // 8, **kw)
+        self.upscale_layer_norm = layer_norm(c // 4, 1e-6, **kw)
+        self.output_hypernetworks_mlps = nnx.List([FeedForward(c, c, c // 8, 3, **kw)
                                                    for _ in range(self.num_mask_tokens)])
-        self.iou_prediction_head = FeedForward(rngs, c, cfg.iou_head_hidden_dim, self.num_mask_tokens,
-                                               cfg.iou_head_depth, sigmoid_output=True)
-        self.conv_s0 = conv(rngs, c, c // 8, 1)
-        self.conv_s1 = conv(rngs, c, c // 4, 1)
-        self.pred_obj_score_head = FeedForward(rngs, c, c, 1, 3)
+        self.iou_prediction_head = FeedForward(c, cfg.iou_head_hidden_dim, self.num_mask_tokens,
+                                               cfg.iou_head_depth, sigmoid_output=True, **kw)
+        self.conv_s0 = conv(c, c // 8, 1, **kw)
+        self.conv_s1 = conv(c, c // 4, 1, **kw)
+        self.pred_obj_score_head = FeedForward(c, c, 1, 3, **kw)
+        self.dtype = dtype
         self.dynamic_multimask_via_stability = cfg.dynamic_multimask_via_stability
         self.stability_delta = cfg.dynamic_multimask_stability_delta
         self.stability_thresh = cfg.dynamic_multimask_stability_thresh
@@ -121,9 +130,9 @@ class MaskDecoder(nnx.Module):
         """
         b, h, w, c = image_embeddings.shape
         p = sparse.shape[1]
-        dtype = self.iou_token.weight.dtype
+        dtype = self.dtype
         output_tokens = jnp.concatenate(
-            [self.obj_score_token.weight[...], self.iou_token.weight[...], self.mask_tokens.weight[...]], axis=0
+            [self.obj_score_token.table(), self.iou_token.table(), self.mask_tokens.table()], axis=0
         )
         tokens = jnp.concatenate([jnp.broadcast_to(output_tokens, (b, p, *output_tokens.shape)),
                                   sparse.astype(dtype)], axis=2).reshape(b * p, -1, c)

@@ -2,18 +2,17 @@
 
 from __future__ import annotations
 
-import dataclasses
-from pathlib import Path
-
 import jax
 import jax.numpy as jnp
 from flax import nnx, struct
 
-from affgrasp_jax.models import lora
+from affgrasp_jax.config import ConfigError
+from affgrasp_jax.models.hf_checkpoint import CheckpointFormat, Pretrained
 
-from .config import LoraConfig, Sam2Config
+from .config import Sam2Config, from_hf_config, to_hf_config
 from .mask_decoder import MaskDecoder
 from .neck import VisionEncoder
+from .params import Sam2NameMap
 from .prompt_encoder import NOT_A_POINT_LABEL, PositionalEmbedding, PromptEncoder, image_positional_embedding
 
 
@@ -32,66 +31,38 @@ class Sam2Output:
     image_embeddings: tuple[jax.Array, jax.Array, jax.Array]
 
 
-def lora_pattern(cfg: LoraConfig) -> str:
-    """The regex of the attention q/k/v projections that get adapters (fused ``qkv`` in Hiera)."""
-    parts = []
-    if cfg.image_encoder:
-        parts.append(r"^vision_encoder/backbone/blocks/\d+/attn/qkv$")
-    if cfg.mask_decoder:
-        parts.append(r"^mask_decoder/transformer/.*/(q_proj|k_proj|v_proj)$")
+# LoRA targets (``LoraConfig.target``): the attention q/k/v projections (fused ``qkv`` in Hiera)
+IMAGE_ENCODER_LORA_TARGET = r"^vision_encoder/backbone/blocks/\d+/attn/qkv$"
+MASK_DECODER_LORA_TARGET = r"^mask_decoder/transformer/.*/(q_proj|k_proj|v_proj)$"
+
+
+def lora_target(*, image_encoder: bool = True, mask_decoder: bool = True) -> str:
+    """The ``LoraConfig.target`` regex of the q/k/v projections of the chosen parts."""
+    parts = [t for t, on in ((IMAGE_ENCODER_LORA_TARGET, image_encoder), (MASK_DECODER_LORA_TARGET, mask_decoder)) if on]
+    if not parts:
+        raise ConfigError("lora_target needs image_encoder or mask_decoder")
     return "|".join(parts)
 
 
-class Sam2Model(nnx.Module):
+class Sam2Model(nnx.Module, Pretrained):
     """SAM 2 for images: Hiera + FPN encoder, prompt encoder, two-way mask decoder.
 
     Attribute paths equal transformers' parameter names (``vision_encoder.backbone.blocks.0...``),
-    so ``from_pretrained`` reads a Hugging Face folder through the explicit map in ``params.py``.
+    so ``from_pretrained`` / ``save_pretrained`` read and write Hugging Face folders
+    (``models.hf_checkpoint``) through the name map in ``params.py``; video-only tensors of the
+    released checkpoints are skipped. A sharded load replicates by default (pass ``rules``).
     """
+
+    checkpoint_format = CheckpointFormat(from_hf=from_hf_config, to_hf=to_hf_config, name_map=Sam2NameMap)
 
     def __init__(self, config: Sam2Config, *, rngs: nnx.Rngs):
         self.config = config
-        self.shared_image_embedding = PositionalEmbedding(rngs, config.prompt_encoder)
-        self.vision_encoder = VisionEncoder(rngs, config.vision)
-        self.prompt_encoder = PromptEncoder(rngs, config.prompt_encoder)
-        self.mask_decoder = MaskDecoder(rngs, config.mask_decoder)
-        self.no_memory_embedding = nnx.Param(jnp.zeros((1, 1, config.vision.fpn_hidden_size)))
-        if config.lora.rank:
-            self._wrap_lora(rngs)
-
-    def _wrap_lora(self, rngs: nnx.Rngs) -> None:
-        cfg = self.config.lora
-        lora.apply_lora(self, lora_pattern(cfg), rank=cfg.rank, alpha=cfg.alpha, rngs=rngs)
-
-    def add_lora(self, cfg: LoraConfig, *, rngs: nnx.Rngs | None = None) -> None:
-        """Wraps the q/k/v projections chosen by ``cfg`` with fresh (zero-effect) adapters."""
-        if self.config.lora.rank:
-            raise ValueError("this model already has LoRA adapters")
-        if cfg.rank:
-            self.config = dataclasses.replace(self.config, lora=cfg)
-            self._wrap_lora(nnx.Rngs(0) if rngs is None else rngs)
-
-    # ---------------------------------------------------------------------------------------
-    @classmethod
-    def from_pretrained(cls, folder: str | Path, *, config: Sam2Config | None = None,
-                        dtype: jnp.dtype | None = None) -> "Sam2Model":
-        """Loads a transformers-format folder (``config.json`` + safetensors, sharded or not).
-
-        ``config`` overrides what ``config.json`` says (for example to add LoRA); ``dtype`` casts
-        the weights after loading. Missing, unexpected or mis-shaped tensors raise ``ValueError``.
-        """
-        from .params import load_pretrained
-
-        return load_pretrained(cls, folder, config=config, dtype=dtype)
-
-    def save_pretrained(self, folder: str | Path) -> Path:
-        """Writes ``config.json`` + ``model.safetensors`` that transformers' ``Sam2Model`` loads.
-
-        LoRA adapters are folded into the exported kernels; the model itself is left unchanged.
-        """
-        from .params import save_pretrained
-
-        return save_pretrained(self, folder)
+        kw = dict(dtype=jnp.dtype(config.dtype), param_dtype=jnp.dtype(config.param_dtype), rngs=rngs)
+        self.shared_image_embedding = PositionalEmbedding(config.prompt_encoder, **kw)
+        self.vision_encoder = VisionEncoder(config.vision, **kw)
+        self.prompt_encoder = PromptEncoder(config.prompt_encoder, **kw)
+        self.mask_decoder = MaskDecoder(config.mask_decoder, **kw)
+        self.no_memory_embedding = nnx.Param(jnp.zeros((1, 1, config.vision.fpn_hidden_size), kw["param_dtype"]))
 
     # ---------------------------------------------------------------------------------------
     def get_image_embeddings(self, pixel_values: jax.Array) -> tuple[jax.Array, jax.Array, jax.Array]:
@@ -103,9 +74,10 @@ class Sam2Model(nnx.Module):
         expected = (3, self.config.vision.backbone.image_size, self.config.vision.backbone.image_size)
         if pixel_values.ndim != 4 or tuple(pixel_values.shape[1:]) != expected:
             raise ValueError(f"pixel_values must be (batch, {', '.join(map(str, expected))}), got {pixel_values.shape}")
-        feat0, feat1, feat2 = self.vision_encoder(pixel_values)
+        dtype = jnp.dtype(self.config.dtype)
+        feat0, feat1, feat2 = self.vision_encoder(jnp.asarray(pixel_values, dtype))
         return (self.mask_decoder.conv_s0(feat0), self.mask_decoder.conv_s1(feat1),
-                feat2 + self.no_memory_embedding[...])
+                feat2 + self.no_memory_embedding[...].astype(dtype))
 
     def __call__(self, pixel_values: jax.Array | None = None, input_points: jax.Array | None = None,
                  input_labels: jax.Array | None = None, input_boxes: jax.Array | None = None,

@@ -6,6 +6,8 @@ they are not computed here.
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -18,9 +20,10 @@ from .layers import conv
 class VisionNeck(nnx.Module):
     """Lateral convs per stage, with a nearest-neighbour top-down path at ``fpn_top_down_levels``."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: VisionConfig):
+    def __init__(self, cfg: VisionConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
         self.convs = nnx.List([
-            conv(rngs, channels, cfg.fpn_hidden_size, cfg.fpn_kernel_size, cfg.fpn_stride, cfg.fpn_padding)
+            conv(channels, cfg.fpn_hidden_size, cfg.fpn_kernel_size, cfg.fpn_stride, cfg.fpn_padding,
+                 dtype=dtype, param_dtype=param_dtype, rngs=rngs)
             for channels in cfg.backbone_channel_list
         ])
         self.top_down_levels = tuple(cfg.fpn_top_down_levels)
@@ -45,9 +48,9 @@ class VisionNeck(nnx.Module):
 class VisionEncoder(nnx.Module):
     """Hiera ``backbone`` + ``neck`` (transformers' ``Sam2VisionModel``)."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: VisionConfig):
-        self.backbone = HieraBackbone(rngs, cfg.backbone)
-        self.neck = VisionNeck(rngs, cfg)
+    def __init__(self, cfg: VisionConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        self.backbone = HieraBackbone(cfg.backbone, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.neck = VisionNeck(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
 
     def __call__(self, pixel_values: jax.Array) -> list[jax.Array]:
         return self.neck(self.backbone(pixel_values))

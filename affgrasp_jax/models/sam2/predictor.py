@@ -17,6 +17,8 @@ import jax.numpy as jnp
 import numpy as np
 from flax import nnx
 
+from affgrasp_jax.shapes import pow2_bucket
+
 from .modeling import Sam2Model
 from .processing import Sam2Processor
 
@@ -29,14 +31,6 @@ class Prediction:
     masks: np.ndarray
     scores: np.ndarray
     union: np.ndarray | None
-
-
-def object_bucket(count: int, minimum: int = 1) -> int:
-    """Smallest power of two >= ``count`` (and >= ``minimum``): the padded object count."""
-    bucket = max(minimum, 1)
-    while bucket < count:
-        bucket *= 2
-    return bucket
 
 
 def best_masks(model: Sam2Model, image_embeddings: tuple[jax.Array, ...], input_boxes: jax.Array,
@@ -81,6 +75,8 @@ class Sam2Predictor:
         if len(boxes) != len(images) or (points is not None and len(points) != len(images)):
             raise ValueError(f"{len(images)} images need as many box (and point) arrays, got {len(boxes)}"
                              + ("" if points is None else f" and {len(points)}"))
+        if not len(images):
+            return []
         pixel_values, sizes = self.processor.preprocess(images)
         counts = []
         for i, image_boxes in enumerate(boxes):
@@ -90,7 +86,7 @@ class Sam2Predictor:
             if points is not None and np.asarray(points[i]).shape != (len(image_boxes), 2):
                 raise ValueError(f"points[{i}] must be ({len(image_boxes)}, 2), got {np.asarray(points[i]).shape}")
             counts.append(len(image_boxes))
-        bucket = object_bucket(max(counts, default=1), self.min_objects)
+        bucket = pow2_bucket(max(counts, default=1), self.min_objects)
         batch_boxes = np.zeros((len(images), bucket, 4), np.float32)
         batch_points = np.zeros((len(images), bucket, 1, 2), np.float32)
         for i, size in enumerate(sizes):

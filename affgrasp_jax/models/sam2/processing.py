@@ -2,7 +2,8 @@
 
 What transformers' ``Sam2Processor`` does, in NumPy: resize every image to the model's square
 input (bilinear with antialiasing, aspect ratio not kept, result rounded to uint8 as torchvision
-does for uint8 images), rescale by 1/255, normalise with the ImageNet mean and std; rescale point
+does for uint8 images: ``resize``), rescale by 1/255, normalise with the ImageNet mean and std
+(``normalize``; ``preprocess`` is the two in turn, for training and inference alike); rescale point
 and box coordinates by the same per-axis factors; upscale mask logits back to each original size
 (bilinear, ``align_corners=False``) and threshold them.
 """
@@ -73,19 +74,42 @@ class Sam2Processor:
         self.mean = np.asarray(mean, np.float32)
         self.std = np.asarray(std, np.float32)
 
+    def resize(self, image: np.ndarray) -> np.ndarray:
+        """``(h, w, 3)`` uint8 RGB image -> ``(S, S, 3)`` uint8: antialiased bilinear, rounded.
+
+        The first half of ``preprocess``; a training pipeline resizes with it too, so a model
+        trains on the pixels it is later evaluated on.
+        """
+        image = np.asarray(image)
+        if image.ndim != 3 or image.shape[2] != 3:
+            raise ValueError(f"expected (height, width, 3) RGB, got shape {image.shape}")
+        if image.dtype != np.uint8:
+            raise ValueError(f"expected uint8 pixels, got {image.dtype}")
+        return np.clip(np.rint(resize_image(image, self.image_size)), 0, 255).astype(np.uint8)
+
+    def normalize(self, images: np.ndarray) -> np.ndarray:
+        """``(b, S, S, 3)`` uint8 images at the model size -> ``(b, 3, S, S)`` float32 ``pixel_values``.
+
+        The second half of ``preprocess``: rescale by 1/255, then the mean and std (in float64,
+        cast once at the end).
+        """
+        images = np.asarray(images)
+        size = self.image_size
+        if images.ndim != 4 or images.shape[1:] != (size, size, 3) or images.dtype != np.uint8:
+            raise ValueError(f"expected (batch, {size}, {size}, 3) uint8 images, got {images.shape} {images.dtype}")
+        values = (images / 255.0 - self.mean) / self.std
+        return values.astype(np.float32).transpose(0, 3, 1, 2)
+
     def preprocess(self, images: Sequence[np.ndarray]) -> tuple[np.ndarray, list[tuple[int, int]]]:
         """``(h, w, 3)`` uint8 RGB images -> ``(b, 3, S, S)`` float32 ``pixel_values`` and their ``(h, w)``."""
-        batch, sizes = [], []
+        resized, sizes = [], []
         for i, image in enumerate(images):
-            image = np.asarray(image)
-            if image.ndim != 3 or image.shape[2] != 3:
-                raise ValueError(f"image {i}: expected (height, width, 3) RGB, got shape {image.shape}")
-            if image.dtype != np.uint8:
-                raise ValueError(f"image {i}: expected uint8 pixels, got {image.dtype}")
-            resized = np.clip(np.rint(resize_image(image, self.image_size)), 0, 255)
-            batch.append(((resized / 255.0 - self.mean) / self.std).astype(np.float32).transpose(2, 0, 1))
-            sizes.append((image.shape[0], image.shape[1]))
-        return np.stack(batch), sizes
+            try:
+                resized.append(self.resize(image))
+            except ValueError as err:
+                raise ValueError(f"image {i}: {err}") from err
+            sizes.append(tuple(np.shape(image)[:2]))
+        return self.normalize(np.stack(resized)), sizes
 
     def rescale_points(self, points: np.ndarray, original_size: tuple[int, int]) -> np.ndarray:
         """``(..., 2)`` ``x, y`` pixel points of an ``(h, w)`` image -> model input pixels."""

@@ -7,6 +7,8 @@ and a box is two corner tokens plus one "not a point" token, as in the reference
 
 from __future__ import annotations
 
+from typing import Any
+
 import jax
 import jax.numpy as jnp
 from flax import nnx
@@ -21,11 +23,13 @@ NOT_A_POINT_LABEL = -1
 class PositionalEmbedding(nnx.Module):
     """Random Fourier features of coordinates in [0, 1]: ``[sin, cos](2 pi (2 x - 1) @ G)``."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: PromptEncoderConfig):
-        self.positional_embedding = Buffer(cfg.scale * jax.random.normal(rngs.params(), (2, cfg.hidden_size // 2)))
+    def __init__(self, cfg: PromptEncoderConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        self.positional_embedding = Buffer(
+            (cfg.scale * jax.random.normal(rngs.params(), (2, cfg.hidden_size // 2))).astype(param_dtype))
+        self.dtype = dtype
 
     def __call__(self, coords: jax.Array) -> jax.Array:
-        gaussian = self.positional_embedding[...]
+        gaussian = self.positional_embedding[...].astype(self.dtype)
         projected = (2 * coords.astype(gaussian.dtype) - 1) @ gaussian
         projected = 2 * jnp.pi * projected
         return jnp.concatenate([jnp.sin(projected), jnp.cos(projected)], axis=-1)
@@ -42,13 +46,14 @@ def image_positional_embedding(embedding: PositionalEmbedding, height: int, widt
 class MaskEmbedding(nnx.Module):
     """Downscales a ``4h x 4w`` mask logit map to the ``h x w`` embedding grid (NHWC)."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: PromptEncoderConfig):
+    def __init__(self, cfg: PromptEncoderConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         quarter = cfg.mask_input_channels // 4
-        self.conv1 = conv(rngs, 1, quarter, 2, 2)
-        self.conv2 = conv(rngs, quarter, cfg.mask_input_channels, 2, 2)
-        self.conv3 = conv(rngs, cfg.mask_input_channels, cfg.hidden_size, 1)
-        self.layer_norm1 = layer_norm(rngs, quarter, cfg.layer_norm_eps)
-        self.layer_norm2 = layer_norm(rngs, cfg.mask_input_channels, cfg.layer_norm_eps)
+        self.conv1 = conv(1, quarter, 2, 2, **kw)
+        self.conv2 = conv(quarter, cfg.mask_input_channels, 2, 2, **kw)
+        self.conv3 = conv(cfg.mask_input_channels, cfg.hidden_size, 1, **kw)
+        self.layer_norm1 = layer_norm(quarter, cfg.layer_norm_eps, **kw)
+        self.layer_norm2 = layer_norm(cfg.mask_input_channels, cfg.layer_norm_eps, **kw)
 
     def __call__(self, masks: jax.Array) -> jax.Array:
         x = gelu(self.layer_norm1(self.conv1(masks)))
@@ -59,12 +64,13 @@ class MaskEmbedding(nnx.Module):
 class PromptEncoder(nnx.Module):
     """Sparse (points, boxes) and dense (mask or "no mask") prompt embeddings."""
 
-    def __init__(self, rngs: nnx.Rngs, cfg: PromptEncoderConfig):
-        self.shared_embedding = PositionalEmbedding(rngs, cfg)
-        self.mask_embed = MaskEmbedding(rngs, cfg)
-        self.no_mask_embed = Embedding(1, cfg.hidden_size, rngs)
-        self.point_embed = Embedding(cfg.num_point_embeddings, cfg.hidden_size, rngs)
-        self.not_a_point_embed = Embedding(1, cfg.hidden_size, rngs)
+    def __init__(self, cfg: PromptEncoderConfig, *, dtype: Any, param_dtype: Any, rngs: nnx.Rngs):
+        kw = dict(dtype=dtype, param_dtype=param_dtype, rngs=rngs)
+        self.shared_embedding = PositionalEmbedding(cfg, **kw)
+        self.mask_embed = MaskEmbedding(cfg, **kw)
+        self.no_mask_embed = Embedding(1, cfg.hidden_size, **kw)
+        self.point_embed = Embedding(cfg.num_point_embeddings, cfg.hidden_size, **kw)
+        self.not_a_point_embed = Embedding(1, cfg.hidden_size, **kw)
         self.input_image_size = cfg.image_size
         grid = cfg.image_size // cfg.patch_size
         self.image_embedding_size = (grid, grid)
@@ -78,9 +84,9 @@ class PromptEncoder(nnx.Module):
             labels = jnp.pad(labels, ((0, 0), (0, 0), (0, 1)), constant_values=NOT_A_POINT_LABEL)
         embedded = self.shared_embedding(points / self.input_image_size)
         labels = labels[..., None]
-        embedded = jnp.where(labels == NOT_A_POINT_LABEL, self.not_a_point_embed.weight[...][0], embedded)
+        embedded = jnp.where(labels == NOT_A_POINT_LABEL, self.not_a_point_embed.table()[0], embedded)
         embedded = jnp.where(labels == PAD_LABEL, 0.0, embedded).astype(embedded.dtype)
-        table = self.point_embed.weight[...]
+        table = self.point_embed.table()
         learned = jnp.take(table, jnp.clip(labels[..., 0], 0, table.shape[0] - 1), axis=0)
         return embedded + learned * (labels >= 0).astype(table.dtype)
 
@@ -88,9 +94,9 @@ class PromptEncoder(nnx.Module):
         """``(b, p, 4)`` pixel boxes ``x1, y1, x2, y2`` -> ``(b, p, 3, c)`` (two corners + not-a-point)."""
         corners = (boxes + 0.5).reshape(*boxes.shape[:2], 2, 2)
         embedded = self.shared_embedding(corners / self.input_image_size)
-        table = self.point_embed.weight[...]
+        table = self.point_embed.table()
         embedded = embedded + table[2:4]
-        filler = jnp.broadcast_to(self.not_a_point_embed.weight[...], (*boxes.shape[:2], 1, table.shape[1]))
+        filler = jnp.broadcast_to(self.not_a_point_embed.table(), (*boxes.shape[:2], 1, table.shape[1]))
         return jnp.concatenate([embedded, filler.astype(embedded.dtype)], axis=2)
 
     def __call__(self, input_points: jax.Array | None, input_labels: jax.Array | None,
@@ -110,5 +116,5 @@ class PromptEncoder(nnx.Module):
         if input_masks is not None:
             dense = self.mask_embed(jnp.transpose(input_masks, (0, 2, 3, 1)).astype(sparse.dtype))
         else:
-            dense = jnp.broadcast_to(self.no_mask_embed.weight[...][0], (batch_size, h, w, sparse.shape[-1]))
+            dense = jnp.broadcast_to(self.no_mask_embed.table()[0], (batch_size, h, w, sparse.shape[-1]))
         return sparse, dense

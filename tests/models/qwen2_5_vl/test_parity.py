@@ -21,7 +21,6 @@ from affgrasp_jax.models.qwen2_5_vl import (
     prepare_inputs,
     vision_layout,
 )
-from affgrasp_jax.models.qwen2_5_vl.params import CheckpointError
 
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
@@ -260,32 +259,6 @@ def test_sharded_checkpoint_loads(untied, tmp_path):
     again = Qwen2_5_VLForConditionalGeneration.from_pretrained(tmp_path)
     for (path, a), (_, b) in zip(nnx.to_flat_state(nnx.state(again)), nnx.to_flat_state(ours.state)):
         np.testing.assert_array_equal(np.asarray(a.get_value()), np.asarray(b.get_value()), err_msg=str(path))
-
-
-def _rewrite(folder, target, edit):
-    from safetensors.numpy import load_file, save_file
-
-    tensors = load_file(folder / "model.safetensors")
-    edit(tensors)
-    target.mkdir()
-    (target / "config.json").write_text((folder / "config.json").read_text())
-    save_file(tensors, target / "model.safetensors")
-    return target
-
-
-@pytest.mark.parametrize(
-    ("edit", "message"),
-    [
-        (lambda t: t.pop("model.norm.weight"), "missing tensor.*model.norm.weight"),
-        (lambda t: t.update({"model.extra.weight": np.zeros(3, np.float32)}), "unexpected tensor.*model.extra.weight"),
-        (lambda t: t.update({"model.norm.weight": np.zeros(5, np.float32)}), "model.norm.weight has shape \\(5,\\)"),
-    ],
-    ids=["missing", "unexpected", "misshaped"],
-)
-def test_bad_checkpoint_is_an_error_naming_the_tensor(untied_checkpoint, tmp_path, edit, message):
-    bad = _rewrite(untied_checkpoint[1], tmp_path / "bad", edit)
-    with pytest.raises(CheckpointError, match=message):
-        Qwen2_5_VLForConditionalGeneration.from_pretrained(bad)
 
 
 def test_image_tokens_must_match_grid(untied):

@@ -187,7 +187,7 @@ def test_lora_policy_rolls_out_from_its_split_state(models, batch, tmp_path):
     torch_model, ours, graphdef, state = models
     torch_model.save_pretrained(tmp_path)
     adapted = Qwen2_5_VLForConditionalGeneration.from_pretrained(tmp_path)
-    lora.apply_lora(adapted, r"^model/layers/.*(q_proj|v_proj|down_proj)$", rank=4, rngs=nnx.Rngs(1))
+    lora.apply_lora(adapted, lora.LoraConfig(rank=4, target=r"^model/layers/.*(q_proj|v_proj|down_proj)$"), rngs=nnx.Rngs(1))
     rng = np.random.RandomState(2)
     for _, layer in lora.lora_layers(adapted):  # trained-looking adapters: B is no longer zero
         layer.lora_b.set_value(jnp.asarray(rng.randn(*layer.lora_b.get_value().shape) * 0.5, jnp.float32))

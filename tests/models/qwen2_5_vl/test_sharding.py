@@ -1,4 +1,4 @@
-"""Sharded logits on 8 fake CPU devices equal single-device logits (run in a subprocess: XLA_FLAGS must
+"""Sharded logits on 8 fake CPU devices equal single-device logits; both ports load onto a mesh (run in a subprocess: XLA_FLAGS must
 be set before jax starts, and the rest of the suite keeps one device)."""
 
 from __future__ import annotations
@@ -57,8 +57,22 @@ SCRIPT = textwrap.dedent(
     kernel = [v for p, v in q if p[-2:] == ("q_proj", "kernel")][0].get_value()
     assert kernel.sharding.spec == jax.sharding.PartitionSpec("fsdp", "tensor"), kernel.sharding
     d2 = float(np.abs(np.asarray(run(s2, x)) - single).max())
-    print(f"DIFFS {d1:.3e} {d2:.3e}")
-    assert d1 <= 2e-5 and d2 <= 2e-5
+
+    # SAM 2 loads onto the same mesh through the same loader: replicated by default, or by rules
+    from affgrasp_jax.models.sam2 import Sam2Config, Sam2Model
+    sam = Sam2Model(preset(Sam2Config, "tiny"), rngs=nnx.Rngs(0))
+    sam_folder = sam.save_pretrained(tempfile.mkdtemp())
+    P = jax.sharding.PartitionSpec
+    placed = Sam2Model.from_pretrained(sam_folder, mesh=mesh, rules=((r"attn/qkv/kernel$", P("fsdp", "tensor")),))
+    qkv = placed.vision_encoder.backbone.blocks[0].attn.qkv.kernel.get_value()
+    assert qkv.sharding.spec == P("fsdp", "tensor") and len(qkv.sharding.device_set) == 8, qkv.sharding
+    replicated = Sam2Model.from_pretrained(sam_folder, mesh=mesh).vision_encoder.backbone.blocks[0].attn.qkv.kernel.get_value()
+    assert replicated.sharding.spec == P() and len(replicated.sharding.device_set) == 8
+    px = jnp.asarray(np.random.RandomState(1).randn(2, 3, 128, 128).astype(np.float32))
+    embed = lambda m: jax.jit(lambda s, p: nnx.merge(nnx.graphdef(m), s).get_image_embeddings(p)[-1])(nnx.state(m), px)
+    d3 = float(np.abs(np.asarray(embed(placed)) - np.asarray(embed(sam))).max())
+    print(f"DIFFS {d1:.3e} {d2:.3e} {d3:.3e}")
+    assert d1 <= 2e-5 and d2 <= 2e-5 and d3 <= 2e-5
     """
 )
 

@@ -17,7 +17,7 @@ from affgrasp_jax.models.sam2.params import transformers_model
 
 @pytest.fixture(scope="session")
 def tiny_cfg() -> Sam2Config:
-    return preset(Sam2Config, "tiny-test")
+    return preset(Sam2Config, "tiny")
 
 
 @pytest.fixture(scope="session")

@@ -13,18 +13,19 @@ import transformers
 from flax import nnx
 
 from affgrasp_jax.models import lora
-from affgrasp_jax.models.sam2 import Sam2Model
-from affgrasp_jax.models.sam2.config import LoraConfig
+from affgrasp_jax.models.sam2 import Sam2Model, lora_target
 
 
-def _lora_cfg(tiny_cfg, image_encoder=True):
-    return dataclasses.replace(tiny_cfg, lora=LoraConfig(rank=4, alpha=8.0, image_encoder=image_encoder,
-                                                         mask_decoder=True))
+def _with_adapters(checkpoint, image_encoder=True):
+    model = Sam2Model.from_pretrained(checkpoint)
+    cfg = lora.LoraConfig(rank=4, alpha=8.0, target=lora_target(image_encoder=image_encoder, mask_decoder=True))
+    lora.apply_lora(model, cfg, rngs=nnx.Rngs(0))
+    return model
 
 
 @pytest.fixture(scope="module")
-def lora_model(checkpoint, tiny_cfg):
-    return Sam2Model.from_pretrained(checkpoint, config=_lora_cfg(tiny_cfg))
+def lora_model(checkpoint):
+    return _with_adapters(checkpoint)
 
 
 def _forward(full_forward, model, inputs):
@@ -69,10 +70,10 @@ def test_merged_equals_unmerged_and_export_carries_the_adapters(lora_model, ours
     np.testing.assert_allclose(ref.pred_masks.numpy(), np.asarray(unmerged[0]), atol=1e-4)
 
 
-def test_only_adapters_get_gradients(checkpoint, tiny_cfg, embeddings, box_point_inputs):
+def test_only_adapters_get_gradients(checkpoint, embeddings, box_point_inputs):
     # Decoder adapters on precomputed image embeddings: the encoder's adapters are covered above,
     # and differentiating through the decoder alone keeps the compile short.
-    model = Sam2Model.from_pretrained(checkpoint, config=_lora_cfg(tiny_cfg, image_encoder=False))
+    model = _with_adapters(checkpoint, image_encoder=False)
     _randomise_adapters(model, 10)  # B != 0, so A receives gradient too
     _, boxes, points = (jnp.asarray(x) for x in box_point_inputs)
     before = jax.tree.map(np.asarray, nnx.state(model, nnx.Param))

@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
-
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -13,8 +11,7 @@ import torch.nn.functional as F
 from flax import nnx
 
 from affgrasp_jax.models import lora
-from affgrasp_jax.models.sam2 import Sam2Model
-from affgrasp_jax.models.sam2.config import LoraConfig
+from affgrasp_jax.models.sam2 import MASK_DECODER_LORA_TARGET, Sam2Model
 from affgrasp_jax.models.sam2.losses import (dice_loss, mask_iou, sam2_loss, sigmoid_focal_loss,
                                              upscale_logits)
 
@@ -64,8 +61,8 @@ def test_upscale_matches_bilinear():
 
 
 def test_lora_steps_on_the_loss_reduce_it_and_touch_only_adapters(checkpoint, tiny_cfg, embeddings):
-    cfg = dataclasses.replace(tiny_cfg, lora=LoraConfig(rank=4, alpha=8.0, mask_decoder=True))
-    model = Sam2Model.from_pretrained(checkpoint, config=cfg)
+    model = Sam2Model.from_pretrained(checkpoint, config=tiny_cfg)
+    lora.apply_lora(model, lora.LoraConfig(rank=4, alpha=8.0, target=MASK_DECODER_LORA_TARGET), rngs=nnx.Rngs(0))
     base_before = jax.tree.map(np.asarray, nnx.state(model, nnx.Param))
     target = np.zeros((2, 1, 32, 32), np.float32)
     target[0, 0, 4:20, 6:24] = 1

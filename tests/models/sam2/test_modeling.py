@@ -135,7 +135,7 @@ def test_bad_prompts_raise_clear_errors(ours, embeddings):
 def test_real_tiny_preset_matches_transformers(tmp_path, full_forward):
     """The released Hiera-tiny layout (windows 8/4/14/7, global blocks 5/7/9) at 256 px: padded
     windows at the 16 x 16 and 8 x 8 stages and query pooling across them."""
-    cfg = for_image_size(preset(Sam2Config, "tiny"), 256)
+    cfg = for_image_size(preset(Sam2Config, "hiera-tiny"), 256)
     reference = transformers_model(cfg, seed=1)
     reference.save_pretrained(tmp_path)
     model = Sam2Model.from_pretrained(tmp_path)

@@ -16,7 +16,7 @@ from safetensors.numpy import load_file, save_file
 from affgrasp_jax.config import ConfigError, preset
 from affgrasp_jax.models.sam2 import Sam2Config, Sam2Model
 from affgrasp_jax.models.sam2.config import HieraConfig, read_hf_config
-from affgrasp_jax.models.sam2.params import name_map, transformers_model
+from affgrasp_jax.models.sam2.params import Sam2NameMap, transformers_model
 
 
 def _rewrite(checkpoint, tmp_path, change):
@@ -30,19 +30,6 @@ def _rewrite(checkpoint, tmp_path, change):
 
 def test_config_json_reads_back_as_the_preset(checkpoint, tiny_cfg):
     assert read_hf_config(checkpoint) == tiny_cfg
-
-
-def test_missing_extra_and_misshaped_tensors_are_named(checkpoint, tmp_path):
-    name = "mask_decoder.iou_token.weight"
-    folder = _rewrite(checkpoint, tmp_path / "a", lambda t: t.pop(name))
-    with pytest.raises(ValueError, match=f"missing tensors: {name}"):
-        Sam2Model.from_pretrained(folder)
-    folder = _rewrite(checkpoint, tmp_path / "b", lambda t: t.update({"mask_decoder.bogus": np.zeros(3, np.float32)}))
-    with pytest.raises(ValueError, match="unexpected tensors: mask_decoder.bogus"):
-        Sam2Model.from_pretrained(folder)
-    folder = _rewrite(checkpoint, tmp_path / "c", lambda t: t.update({name: np.zeros((2, 32), np.float32)}))
-    with pytest.raises(ValueError, match=r"iou_token.weight: checkpoint shape \(2, 32\), model expects \(1, 32\)"):
-        Sam2Model.from_pretrained(folder)
 
 
 def test_sharded_checkpoints_load(reference, ours, tmp_path):
@@ -76,25 +63,29 @@ def test_dtype_cast_on_load(checkpoint):
     assert dtypes == {jnp.dtype(jnp.bfloat16)}
 
 
-@pytest.mark.parametrize("name", ["tiny", "small", "base-plus", "large"])
+@pytest.mark.parametrize("name", ["tiny", "hiera-tiny", "hiera-small", "hiera-base-plus", "hiera-large"])
 def test_presets_have_the_transformers_tensor_shapes(name):
     cfg = preset(Sam2Config, name)
     with torch.device("meta"):
         reference = transformers_model(cfg)
     want = {k: tuple(v.shape) for k, v in reference.state_dict().items()}
     abstract = nnx.eval_shape(lambda: Sam2Model(cfg, rngs=nnx.Rngs(0)))
-    got = {k: shape for k, (_, shape, _) in name_map(abstract).items()}
+    names = Sam2NameMap(cfg)
+    got = {}
+    for path, var in nnx.to_flat_state(nnx.state(abstract)):
+        name, layout = names.tensor("/".join(map(str, path)), var.get_value().shape)
+        got[name] = layout.checkpoint_shape(var.get_value().shape)
     assert got == want
 
 
 def test_real_presets_shapes():
-    large = preset(Sam2Config, "large").vision.backbone
+    large = preset(Sam2Config, "hiera-large").vision.backbone
     assert (large.hidden_size, large.blocks_per_stage, large.window_size_per_stage) == (144, (2, 6, 36, 4), (8, 4, 16, 8))
-    assert preset(Sam2Config, "base-plus").vision.backbone.window_positional_embedding_background_size == (14, 14)
+    assert preset(Sam2Config, "hiera-base-plus").vision.backbone.window_positional_embedding_background_size == (14, 14)
 
 
 def test_global_attention_at_a_pooling_stage_start_is_rejected():
-    cfg = preset(Sam2Config, "tiny")
+    cfg = preset(Sam2Config, "hiera-tiny")
     with pytest.raises(ConfigError, match="first block of a pooling stage"):
         dataclasses.replace(cfg, vision=dataclasses.replace(
             cfg.vision, backbone=dataclasses.replace(cfg.vision.backbone, global_attention_blocks=(3, 7))))
@@ -110,10 +101,8 @@ def test_hiera_defaults_match_transformers():
 
 
 def test_inconsistent_configs_are_rejected_by_name(tiny_cfg):
-    from affgrasp_jax.models.sam2.config import LoraConfig, from_hf_config
+    from affgrasp_jax.models.sam2.config import from_hf_config
 
-    with pytest.raises(ConfigError, match="lora.image_encoder or lora.mask_decoder"):
-        dataclasses.replace(tiny_cfg, lora=LoraConfig(rank=4, image_encoder=False, mask_decoder=False))
     with pytest.raises(ConfigError, match="prompt_encoder.image_size"):
         dataclasses.replace(tiny_cfg, prompt_encoder=dataclasses.replace(tiny_cfg.prompt_encoder, image_size=256))
     with pytest.raises(ConfigError, match="model_type 'sam'"):

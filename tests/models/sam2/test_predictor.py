@@ -7,7 +7,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from affgrasp_jax.models.sam2.predictor import Sam2Predictor, object_bucket
+from affgrasp_jax.models.sam2.predictor import Sam2Predictor
 
 
 @pytest.fixture(scope="module")
@@ -65,7 +65,3 @@ def test_bad_prompt_arrays_are_rejected(predictor):
     with pytest.raises(ValueError, match=r"points\[0\] must be \(3, 2\)"):
         predictor.predict(images, boxes, [points[0][:2], points[1]])
 
-
-def test_object_bucket():
-    assert [object_bucket(n) for n in (0, 1, 2, 3, 5, 8)] == [1, 1, 2, 4, 8, 8]
-    assert object_bucket(3, minimum=8) == 8

@@ -58,3 +58,22 @@ def test_bad_images_are_rejected():
         processor.preprocess([np.zeros((10, 10), np.uint8)])
     with pytest.raises(ValueError, match="expected uint8"):
         processor.preprocess([np.zeros((10, 10, 3), np.float32)])
+
+
+def test_preprocess_is_resize_then_normalize_bit_for_bit():
+    processor = Sam2Processor(image_size=64)
+    images = [np.random.RandomState(s).randint(0, 256, (40 + s, 90 - s, 3)).astype(np.uint8) for s in range(3)]
+    resized = [processor.resize(image) for image in images]
+    assert all(r.shape == (64, 64, 3) and r.dtype == np.uint8 for r in resized)
+    np.testing.assert_array_equal(resized[0], np.clip(np.rint(resize_image(images[0], 64)), 0, 255))
+    pixel_values, _ = processor.preprocess(images)
+    np.testing.assert_array_equal(processor.normalize(np.stack(resized)), pixel_values)
+    np.testing.assert_array_equal(processor.normalize(np.stack(resized[1:2])), pixel_values[1:2])  # per image
+
+
+def test_normalize_takes_only_model_size_uint8_batches():
+    processor = Sam2Processor(image_size=64)
+    with pytest.raises(ValueError, match=r"expected \(batch, 64, 64, 3\) uint8"):
+        processor.normalize(np.zeros((1, 32, 32, 3), np.uint8))
+    with pytest.raises(ValueError, match="uint8"):
+        processor.normalize(np.zeros((1, 64, 64, 3), np.float32))

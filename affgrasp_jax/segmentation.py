@@ -20,6 +20,7 @@ import numpy as np
 
 from affgrasp_jax.config import ConfigError, preset, register_preset
 from affgrasp_jax.data.prompts import to_image_coords
+from affgrasp_jax.errors import CheckpointError
 from affgrasp_jax.rl.parsing import answer_content, parse_responses, thinking_format_ok
 
 # Placeholders of ``SegmentConfig.prompt_template``, replaced literally (the template's JSON braces
@@ -195,9 +196,10 @@ class Segmenter:
         from affgrasp_jax.models.sam2 import Sam2Model
         from affgrasp_jax.models.sam2.predictor import Sam2Predictor
 
+        # both folders are checked before the (large) Qwen2.5-VL weights are read
         for name, folder in (("Qwen2.5-VL", qwen_folder), ("SAM 2", sam_folder)):
             if not (Path(folder) / "config.json").is_file():
-                raise FileNotFoundError(f"{name} checkpoint folder {folder} has no config.json")
+                raise CheckpointError(f"{name} checkpoint folder {folder} has no config.json")
         return cls(QwenResponder.from_pretrained(qwen_folder, config), Sam2Predictor(Sam2Model.from_pretrained(sam_folder)), config)
 
     def segment(self, images: Sequence[np.ndarray], instructions: Sequence[str]) -> list[SegmentResult]:

@@ -61,11 +61,11 @@ def write_tiny_qwen(folder: Path, seed: int = 0) -> Path:
 
 
 def write_tiny_sam(folder: Path, seed: int = 0) -> Path:
-    """The ``tiny-test`` SAM 2 (128-pixel input) with random weights, in transformers' format."""
+    """The ``tiny`` SAM 2 (128-pixel input) with random weights, in transformers' format."""
     from affgrasp_jax.config import preset
     from affgrasp_jax.models.sam2 import Sam2Config
     from affgrasp_jax.models.sam2.params import transformers_model
 
     folder.mkdir(parents=True, exist_ok=True)
-    transformers_model(preset(Sam2Config, "tiny-test"), seed=seed).save_pretrained(folder)
+    transformers_model(preset(Sam2Config, "tiny"), seed=seed).save_pretrained(folder)
     return folder

@@ -13,7 +13,7 @@ import pytest
 
 from affgrasp_jax.config import ConfigError, preset, resolve
 from affgrasp_jax.data.prompts import box_fill_predictor
-from affgrasp_jax.eval.segment import Segmenter, SegmentConfig, write_result
+from affgrasp_jax.segmentation import Segmenter, SegmentConfig, write_result
 from affgrasp_jax.models.sam2 import Sam2Model
 from affgrasp_jax.models.sam2.predictor import Prediction, Sam2Predictor
 

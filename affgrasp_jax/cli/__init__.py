@@ -1,0 +1,49 @@
+"""The ``affgrasp`` command: composes data, evaluation, grasping and training into runs.
+
+Every command resolves one config dataclass (``--preset``, then ``--config FILE``, then trailing
+``key=value`` overrides, then the command's flags), prints it and saves it beside its outputs, so
+a run can be repeated. Each command group is one module that parses its arguments and calls the
+library.
+"""
+
+from __future__ import annotations
+
+import argparse
+import logging
+import sys
+from typing import Callable
+
+from affgrasp_jax import __version__
+from affgrasp_jax.cli import data, grasp, metrics, quickstart, train
+from affgrasp_jax.cli.common import FORMATTER
+from affgrasp_jax.errors import InputError
+
+__all__ = ["build_parser", "main"]
+
+
+def build_parser() -> argparse.ArgumentParser:
+    """The ``affgrasp`` argument parser with every command and its examples."""
+    parser = argparse.ArgumentParser(
+        prog="affgrasp", formatter_class=FORMATTER,
+        description="AffordanceGrasp-R1 in JAX: reasoning affordance segmentation and grasping.",
+        epilog="Run 'affgrasp COMMAND --help' for a command's options and examples.",
+    )
+    parser.add_argument("--version", action="version", version=f"affgrasp-jax {__version__}")
+    parser.add_argument("-v", "--verbose", action="store_true", help="log every skipped sample")
+    commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    for group in (data, metrics, grasp, train, quickstart):
+        group.add_parser(commands)
+    return parser
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Entry point of ``affgrasp``; returns the process exit status."""
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    run: Callable[[argparse.Namespace], int] = args.run
+    try:
+        return run(args)
+    except (InputError, FileNotFoundError) as err:
+        print(f"affgrasp: error: {err}", file=sys.stderr)
+        return 2

@@ -1,0 +1,74 @@
+"""What every command shares: the config layers (``--preset``, ``--config``, ``key=value``, then
+the command's own flags), printing and saving the resolved config, and small output helpers."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import textwrap
+from pathlib import Path
+from typing import Any
+
+from affgrasp_jax import config as C
+from affgrasp_jax.data.ragnet import Subset, open_subset
+
+FORMATTER = argparse.RawDescriptionHelpFormatter
+
+
+def add_config_args(parser: argparse.ArgumentParser, cls: type, default_preset: str = "default") -> None:
+    """``--preset``, ``--config`` and the trailing ``key=value`` overrides of config class ``cls``."""
+    names = ["default", *[n for n in C.preset_names(cls) if n != "default"]]
+    parser.add_argument("--preset", default=default_preset, choices=names, help="named preset (default: %(default)s)")
+    parser.add_argument("--config", type=Path, help="JSON or YAML file applied over the preset (a run's config.yaml repeats it)")
+    parser.add_argument("overrides", nargs="*", metavar="key=value", help="field overrides, dotted for nested fields")
+
+
+def add_data_flags(parser: argparse.ArgumentParser) -> None:
+    """``--root`` and ``--subset``, the spellings of ``data.root`` and ``data.subset``."""
+    parser.add_argument("--root", help="data root holding the subset's pickle (RAGNet or synthetic); sets data.root")
+    parser.add_argument("--subset", help="subset name, e.g. handal_mini, graspnet_seen, synth_val_seen; sets data.subset")
+
+
+def resolve(args: argparse.Namespace, cls: type, flags: dict[str, Any], base: Any = None,
+            overrides: list[str] | None = None) -> Any:
+    """The run's config: the preset (or ``base``), ``--config``, ``key=value`` (``overrides`` if
+    given, else the parsed ones), then the flags that were given (``{"data.root": ...}``), so
+    that explicit flags win."""
+    extra = [f"{key}={json.dumps(value)}" for key, value in flags.items() if value is not None]
+    cfg = C.preset(cls, args.preset) if base is None else base
+    return C.layer(cfg, args.config, [*(args.overrides if overrides is None else overrides), *extra])
+
+
+def start(cfg: Any, out_dir: str | Path) -> None:
+    """Prints the resolved config and saves it as ``out_dir/config.yaml``."""
+    print("config:\n" + textwrap.indent(C.dumps(cfg), "  "), end="")
+    C.save(cfg, Path(out_dir) / "config.yaml")
+
+
+def write_json(path: Path, data: Any) -> Path:
+    """Writes ``data`` as indented JSON; returns the path."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(data, indent=2) + "\n")
+    return path
+
+
+def open_data(cfg: C.DataConfig) -> Subset:
+    """The subset of ``cfg``, announced with its size."""
+    subset = open_subset(cfg.root, cfg.subset, strict=cfg.strict)
+    print(f"subset {cfg.subset}: {len(subset)} entries under {cfg.root}")
+    return subset
+
+
+def report_skips(subset: Subset) -> dict[str, int]:
+    """Prints the skip summary when anything was skipped; returns the counts by reason."""
+    if subset.skips.total:
+        print(subset.skips.summary())
+    return dict(subset.skips.counts)
+
+
+def print_metrics(rows: dict[str, dict[str, Any]]) -> None:
+    """A table of count, gIoU and cIoU per subset."""
+    width = max(len(name) for name in rows)
+    print(f"{'subset':<{width}}  {'count':>5}  {'gIoU':>7}  {'cIoU':>7}")
+    for name, row in rows.items():
+        print(f"{name:<{width}}  {row['count']:>5}  {row['gIoU']:>7.4f}  {row['cIoU']:>7.4f}")

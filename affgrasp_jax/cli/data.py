@@ -1,0 +1,116 @@
+"""``affgrasp data synth|inspect|prompts``: write the synthetic dataset, look at a subset, prompts."""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+from pathlib import Path
+from typing import Any
+
+from affgrasp_jax import config as C
+from affgrasp_jax.cli.common import FORMATTER, add_config_args, add_data_flags, open_data, report_skips, resolve, start, write_json
+
+SYNTH_EXAMPLES = """examples:
+  affgrasp data synth --out runs/synth
+  affgrasp data synth --preset tiny --out /tmp/synth seed=3 novel_classes=[mug]"""
+INSPECT_EXAMPLES = """examples:
+  affgrasp data inspect --root runs/synth --subset synth_val_seen
+  affgrasp data inspect --root /data/ragnet --subset handal_mini limit=32 cols=8"""
+PROMPTS_EXAMPLES = """examples:
+  affgrasp data prompts --root runs/synth --subset synth_train
+  affgrasp data prompts --root runs/synth --subset synth_train --predictor box prompts.iou_threshold=0.7"""
+
+
+def add_parser(commands: argparse._SubParsersAction) -> None:
+    """Registers ``data`` and its three commands."""
+    data = commands.add_parser("data", help="build, inspect and prepare datasets", formatter_class=FORMATTER)
+    data_commands = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
+
+    synth = data_commands.add_parser("synth", help="write the synthetic RGB-D affordance dataset in RAGNet's layout",
+                                     epilog=SYNTH_EXAMPLES, formatter_class=FORMATTER)
+    synth.add_argument("--out", type=Path, default=Path("runs/synth"), help="dataset root to write (default: %(default)s)")
+    add_config_args(synth, C.SynthConfig)
+    synth.set_defaults(run=run_synth)
+
+    inspect = data_commands.add_parser("inspect", help="counts, class histogram and a PNG grid of samples",
+                                       epilog=INSPECT_EXAMPLES, formatter_class=FORMATTER)
+    add_data_flags(inspect)
+    inspect.add_argument("--out", type=Path, help="output folder (default: runs/inspect/SUBSET)")
+    add_config_args(inspect, C.InspectConfig)
+    inspect.set_defaults(run=run_inspect)
+
+    prompts = data_commands.add_parser("prompts", help="box-point prompts per sample, optionally self-consistency filtered",
+                                       epilog=PROMPTS_EXAMPLES, formatter_class=FORMATTER)
+    add_data_flags(prompts)
+    prompts.add_argument("--predictor", choices=["none", "box"], help="mask predictor of the self-consistency filter; sets predictor")
+    prompts.add_argument("--out", type=Path, help="output folder (default: runs/prompts/SUBSET)")
+    add_config_args(prompts, C.PromptsConfig)
+    prompts.set_defaults(run=run_prompts)
+
+
+def run_synth(args: argparse.Namespace) -> int:
+    """``affgrasp data synth``."""
+    from affgrasp_jax.data.synthetic import generate
+
+    cfg = resolve(args, C.SynthConfig, {})
+    start(cfg, args.out)
+    summary = generate(cfg, args.out)
+    write_json(Path(args.out) / "summary.json", summary)
+    print(json.dumps(summary, indent=2))
+    print(f"wrote the synthetic dataset to {args.out}")
+    return 0
+
+
+def run_inspect(args: argparse.Namespace) -> int:
+    """``affgrasp data inspect``."""
+    from affgrasp_jax.data.inspect import class_histogram, render_grid
+
+    cfg = resolve(args, C.InspectConfig, {"data.root": args.root, "data.subset": args.subset})
+    out = Path(args.out) if args.out else Path("runs/inspect") / cfg.data.subset
+    start(cfg, out)
+    subset = open_data(cfg.data)
+    histogram = class_histogram(subset.samples)
+    shown = list(itertools.islice(subset.iter_loaded(), cfg.limit))
+    grid = render_grid(shown, out / "samples.png", cols=cfg.cols, cell=cfg.cell)
+    report = {"subset": cfg.data.subset, "entries": len(subset), "classes": histogram,
+              "skipped": report_skips(subset), "grid": str(grid)}
+    write_json(out / "inspect.json", report)
+    width = max((len(name) for name in histogram), default=5)
+    print(f"{'class':<{width}}  count")
+    for name, count in histogram.items():
+        print(f"{name:<{width}}  {count}")
+    print(f"wrote {grid} ({len(shown)} samples)")
+    return 0
+
+
+def run_prompts(args: argparse.Namespace) -> int:
+    """``affgrasp data prompts``."""
+    from affgrasp_jax.data.prompts import box_fill_predictor, prompt_records, self_consistency_filter
+
+    cfg = resolve(args, C.PromptsConfig, {"data.root": args.root, "data.subset": args.subset,
+                                          "predictor": args.predictor})
+    out = Path(args.out) if args.out else Path("runs/prompts") / cfg.data.subset
+    start(cfg, out)
+    subset = open_data(cfg.data)
+    samples: Any = subset.iter_loaded()
+    report: dict[str, Any] = {}
+    if cfg.predictor == "box":
+        kept, filter_report = self_consistency_filter(
+            samples, box_fill_predictor, threshold=cfg.prompts.iou_threshold,
+            per_component=cfg.prompts.per_component, min_area=cfg.prompts.min_area,
+        )
+        samples = kept
+        report["self_consistency"] = filter_report.counts
+    path = out / "prompts.jsonl"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    written = 0
+    with path.open("w") as f:
+        for record in prompt_records(samples, cfg.prompts):
+            f.write(json.dumps(record) + "\n")
+            written += 1
+    report.update(subset=cfg.data.subset, written=written, skipped=report_skips(subset))
+    write_json(out / "prompts_report.json", report)
+    print(json.dumps(report, indent=2))
+    print(f"wrote {written} prompt records to {path}")
+    return 0

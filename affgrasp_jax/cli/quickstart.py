@@ -1,0 +1,34 @@
+"""``affgrasp quickstart``: the embedded default run (``eval.quickstart.run_quickstart``)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from affgrasp_jax import config as C
+from affgrasp_jax.cli.common import FORMATTER, add_config_args, print_metrics, resolve, start
+
+EXAMPLES = """examples:
+  affgrasp quickstart
+  affgrasp quickstart --preset tiny --out /tmp/quick metrics.convention=visionreasoner"""
+
+
+def add_parser(commands: argparse._SubParsersAction) -> None:
+    """Registers ``quickstart``."""
+    quick = commands.add_parser("quickstart", help="the embedded default run: synthetic data, prompts, baseline evaluation",
+                                epilog=EXAMPLES, formatter_class=FORMATTER)
+    quick.add_argument("--out", type=Path, default=Path("runs/quickstart"), help="output folder (default: %(default)s)")
+    add_config_args(quick, C.QuickstartConfig)
+    quick.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``affgrasp quickstart``."""
+    from affgrasp_jax.eval.quickstart import REPORT, run_quickstart
+
+    cfg = resolve(args, C.QuickstartConfig, {})
+    start(cfg, args.out)
+    report = run_quickstart(cfg, args.out)
+    print_metrics(report["box_baseline"])
+    print(f"done in {report['seconds']} s; wrote {Path(args.out) / REPORT}")
+    return 0

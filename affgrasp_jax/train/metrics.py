@@ -1,0 +1,108 @@
+"""What a run records: a JSONL metrics log, a progress bar, a step timer, a plot of the curves.
+
+The metrics log is appended to and flushed line by line, so a run that is stopped keeps every
+record written so far, and a resumed run continues the same file (records past the restored step
+are dropped first, so no step appears twice).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+from tqdm.auto import tqdm
+
+
+class MetricsLog:
+    """Appends one JSON object per line to ``path``; ``truncate_after(step)`` prepares a resume."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+
+    def truncate_after(self, step: int) -> None:
+        """Keeps only the records whose ``step`` is at most ``step`` (those of the restored run)."""
+        kept = [r for r in read_metrics(self.path) if r.get("step", 0) <= step]
+        self.path.write_text("".join(json.dumps(r) + "\n" for r in kept))
+
+    def write(self, record: dict[str, Any]) -> None:
+        """Appends ``record`` (floats of arrays are converted) and flushes it to disk."""
+        plain = {key: _plain(value) for key, value in record.items()}
+        with self.path.open("a") as f:
+            f.write(json.dumps(plain) + "\n")
+
+
+def _plain(value: Any) -> Any:
+    if hasattr(value, "item") and getattr(value, "ndim", 1) == 0:
+        return value.item()
+    return value
+
+
+def read_metrics(path: str | Path) -> list[dict[str, Any]]:
+    """The records of a metrics log (``[]`` when it does not exist yet)."""
+    path = Path(path)
+    if not path.exists():
+        return []
+    return [json.loads(line) for line in path.read_text().splitlines() if line.strip()]
+
+
+def progress(total: int, initial: int = 0, desc: str = "train") -> tqdm:
+    """A tqdm bar over ``total`` steps starting at ``initial`` (a resumed run starts part-way)."""
+    return tqdm(total=total, initial=initial, desc=desc, unit="step", dynamic_ncols=True, leave=True)
+
+
+class StepTimer:
+    """Seconds per step, excluding the first measured step of a process (it includes compiling)."""
+
+    def __init__(self) -> None:
+        self._last: float | None = None
+        self.times: list[float] = []
+
+    def tick(self) -> float:
+        """Marks the end of a step; returns its duration (``nan`` for the first mark)."""
+        now = time.perf_counter()
+        elapsed = math.nan if self._last is None else now - self._last
+        self._last = now
+        if not math.isnan(elapsed):
+            self.times.append(elapsed)
+        return elapsed
+
+    def mean(self, skip_first: bool = True) -> float:
+        """Mean step time, leaving out the compile step when ``skip_first`` and more are known."""
+        times = self.times[1:] if skip_first and len(self.times) > 1 else self.times
+        return sum(times) / len(times) if times else math.nan
+
+
+def plot_curves(records: Iterable[dict[str, Any]], path: str | Path, keys: Sequence[str],
+                title: str = "") -> Path:
+    """One panel per key of ``keys`` against ``step`` (keys absent from every record are skipped).
+
+    Uses matplotlib's Agg backend, so it works without a display.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    records = list(records)
+    present = [k for k in keys if any(k in r for r in records)]
+    if not present:
+        raise ValueError(f"no record holds any of {', '.join(keys)}: nothing to plot")
+    fig, axes = plt.subplots(1, len(present), figsize=(4.5 * len(present), 3.5), squeeze=False)
+    for ax, key in zip(axes[0], present):
+        points = [(r["step"], r[key]) for r in records if key in r and "step" in r]
+        ax.plot([p[0] for p in points], [p[1] for p in points], marker="o" if len(points) < 30 else None)
+        ax.set_xlabel("step")
+        ax.set_title(key)
+        ax.grid(alpha=0.3)
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
