@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import os
+import subprocess
+import sys
 from pathlib import Path
+from typing import Callable
 
 import pytest
 
@@ -16,3 +20,26 @@ def synth_root(tmp_path_factory) -> Path:
     root = tmp_path_factory.mktemp("synth")
     generate(preset(SynthConfig, "tiny"), root)
     return root
+
+
+@pytest.fixture
+def on_fake_devices(tmp_path) -> Callable[..., list[str]]:
+    """Runs a Python script on 8 fake CPU devices; returns its stdout lines that start with ``tag``.
+
+    A subprocess, because ``XLA_FLAGS`` must be set before jax starts and the rest of the suite keeps
+    one device. A failing script fails the test with the end of its output.
+    """
+
+    def run(script: str, tag: str, *args: str) -> list[str]:
+        path = tmp_path / "on_fake_devices.py"
+        path.write_text(script)
+        env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+        result = subprocess.run([sys.executable, str(path), *args], env=env, capture_output=True, text=True,
+                                timeout=600)
+        assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
+        lines = [line for line in result.stdout.splitlines() if line.startswith(tag)]
+        assert lines, f"the script printed no {tag} line: {result.stdout[-2000:]}"
+        print(lines[0])
+        return lines
+
+    return run

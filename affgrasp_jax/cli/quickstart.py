@@ -28,7 +28,7 @@ def run(args: argparse.Namespace) -> int:
 
     cfg = resolve(args, C.QuickstartConfig, {})
     start(cfg, args.out)
-    report = run_quickstart(cfg, args.out)
+    report = run_quickstart(cfg, args.out, log=print)
     print_metrics(report["box_baseline"])
     print(f"done in {report['seconds']} s; wrote {Path(args.out) / REPORT}")
     return 0

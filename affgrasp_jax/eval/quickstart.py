@@ -8,6 +8,7 @@ as the mask) on the validation subsets. The baseline is a floor any segmenter mu
 from __future__ import annotations
 
 import json
+import logging
 import time
 from pathlib import Path
 from typing import Any, Callable
@@ -23,6 +24,8 @@ from affgrasp_jax.eval.folder import write_mask
 from affgrasp_jax.eval.runner import PredictBatch, score_subset
 
 REPORT = "report.json"
+
+logger = logging.getLogger(__name__)
 
 
 def box_baseline(prompts: PromptConfig) -> PredictBatch:
@@ -40,10 +43,10 @@ def box_baseline(prompts: PromptConfig) -> PredictBatch:
     return predict
 
 
-def run_quickstart(cfg: QuickstartConfig, out: str | Path, log: Callable[[str], None] = print) -> dict[str, Any]:
+def run_quickstart(cfg: QuickstartConfig, out: str | Path, log: Callable[[str], None] = logger.info) -> dict[str, Any]:
     """Runs the quickstart into ``out``: ``data/``, ``predictions/<subset>/`` and ``report.json``.
 
-    ``log`` receives one line per stage. Returns the report: the synthetic dataset's summary, the
+    ``log`` receives one line per stage (default: this module's logger; the CLI prints them). Returns the report: the synthetic dataset's summary, the
     self-consistency counts, ``box_baseline`` {subset: gIoU, cIoU, count, failed, missing} and
     the run's seconds.
     """

@@ -7,9 +7,6 @@ device. A run stopped on one device resumes on the mesh; a mesh checkpoint resto
 from __future__ import annotations
 
 import dataclasses
-import os
-import subprocess
-import sys
 import textwrap
 
 from affgrasp_jax import config as C
@@ -82,15 +79,7 @@ SCRIPT = textwrap.dedent(
 )
 
 
-def test_mesh_run_and_resume_equal_the_single_device_run(tmp_path):
+def test_mesh_run_and_resume_equal_the_single_device_run(tmp_path, on_fake_devices):
     random_base = build_model(dataclasses.replace(C.preset(SamTrainConfig, "tiny"), lora=LoraConfig(rank=0)))
     random_base.save_pretrained(tmp_path / "base")
-    script = tmp_path / "sam_sharded.py"
-    script.write_text(SCRIPT)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-    result = subprocess.run([sys.executable, str(script), str(tmp_path)], env=env, capture_output=True,
-                            text=True, timeout=600)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    lines = [line for line in result.stdout.splitlines() if line.startswith("MAX_LOSS_RELDIFF")]
-    assert lines
-    print(lines[0])
+    on_fake_devices(SCRIPT, "MAX_LOSS_RELDIFF", str(tmp_path))

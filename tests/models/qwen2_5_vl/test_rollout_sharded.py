@@ -5,9 +5,6 @@ Runs in a subprocess: XLA_FLAGS must be set before jax starts, and the rest of t
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import textwrap
 
 SCRIPT = textwrap.dedent(
@@ -50,12 +47,5 @@ SCRIPT = textwrap.dedent(
 )
 
 
-def test_sharded_rollout_equals_single_device(tmp_path):
-    script = tmp_path / "sharded_rollout.py"
-    script.write_text(SCRIPT)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-    result = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    lines = [line for line in result.stdout.splitlines() if line.startswith("LOGPROB_DIFF")]
-    assert lines
-    print(lines[0])
+def test_sharded_rollout_equals_single_device(on_fake_devices):
+    on_fake_devices(SCRIPT, "LOGPROB_DIFF")

@@ -3,9 +3,6 @@ be set before jax starts, and the rest of the suite keeps one device)."""
 
 from __future__ import annotations
 
-import os
-import subprocess
-import sys
 import textwrap
 
 SCRIPT = textwrap.dedent(
@@ -77,12 +74,5 @@ SCRIPT = textwrap.dedent(
 )
 
 
-def test_sharded_logits_equal_single_device(tmp_path):
-    script = tmp_path / "sharded.py"
-    script.write_text(SCRIPT)
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
-    result = subprocess.run([sys.executable, str(script)], env=env, capture_output=True, text=True, timeout=600)
-    assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]
-    diffs = [line for line in result.stdout.splitlines() if line.startswith("DIFFS")]
-    print(diffs[0])
-    assert diffs
+def test_sharded_logits_equal_single_device(on_fake_devices):
+    on_fake_devices(SCRIPT, "DIFFS")
