@@ -40,7 +40,9 @@ def main(argv: list[str] | None = None) -> int:
     """Entry point of ``affgrasp``; returns the process exit status."""
     parser = build_parser()
     args = parser.parse_args(argv)
-    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    # force: an imported library may have configured the root logger already
+    logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s",
+                        force=True)
     run: Callable[[argparse.Namespace], int] = args.run
     try:
         return run(args)
