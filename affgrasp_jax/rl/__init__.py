@@ -1,2 +1,3 @@
-"""The pure RL library users import into their own trainers: answer parsing, jitted rewards and the
-one-to-one matching they use (arrays in, arrays out; no trainer, model loader or dataset)."""
+"""The pure RL library users import into their own trainers: answer parsing, jitted rewards, the
+one-to-one matching they use, and GRPO's advantages and loss (arrays in, arrays out; no trainer,
+model loader or dataset)."""

@@ -1,0 +1,133 @@
+"""GRPO's algorithm as pure functions of arrays: group-relative advantages and the clipped loss.
+
+Nothing here knows a model, a trainer or a dataset, so any JAX trainer can import it.
+
+- ``group_advantages``: each completion's reward relative to the other completions of its prompt,
+  ``(r - group mean) / (std + eps)`` (the paper's A_i), with the std of the group (GRPO), of the
+  whole batch, or none at all (Dr. GRPO).
+- ``grpo_loss``: per token, the PPO clipped ratio objective against the rollout's log-probs (the
+  old policy: with one optimizer step per rollout they need no separate pass), plus ``beta`` times
+  the k3 estimator of KL(pi || pi_ref), ``exp(ref - logp) - (ref - logp) - 1``, minus an optional
+  entropy bonus; averaged over the unmasked tokens of the batch (``token_mean``) or per sequence
+  then over sequences (``seq_mean_token_mean``).
+
+Arrays are ``[rows, tokens]`` with rows ordered group by group (row ``b * G + g`` is completion g
+of prompt b, as the rollout engine returns them). Both functions are jittable (their string
+options are static) and ``grpo_loss`` is differentiable in ``logps``.
+"""
+
+from __future__ import annotations
+
+from typing import Literal
+
+import chex
+import jax
+import jax.numpy as jnp
+
+Std = Literal["unbiased", "biased", "none"]
+Scale = Literal["group", "batch"]
+Aggregation = Literal["token_mean", "seq_mean_token_mean"]
+
+
+def group_advantages(rewards: jax.Array, group_size: int, eps: float = 1e-6, std: Std = "unbiased",
+                     scale: Scale = "group") -> jax.Array:
+    """Advantages ``(r - mean of r's group) / (std + eps)`` of a flat ``[B * G]`` reward array.
+
+    ``std`` is the estimator ("unbiased": ``ddof=1``, as the GRPO code the paper follows;
+    "biased": ``ddof=0``) or "none" to only centre the rewards (Dr. GRPO). ``scale`` says where the
+    std is taken: within each ``group`` of ``group_size`` rewards, or over the whole ``batch``
+    (the std of every reward, a scale shared by all groups). A group whose rewards are all equal
+    gets advantages 0: it carries no signal.
+    """
+    rewards = jnp.asarray(rewards)
+    chex.assert_rank(rewards, 1)
+    if group_size < 1 or rewards.shape[0] % group_size:
+        raise ValueError(f"{rewards.shape[0]} rewards do not split into groups of {group_size}")
+    if std not in ("unbiased", "biased", "none") or scale not in ("group", "batch"):
+        raise ValueError(f"std must be unbiased, biased or none and scale group or batch, got {std!r}, {scale!r}")
+    grouped = rewards.astype(jnp.float32).reshape(-1, group_size)
+    centred = grouped - grouped.mean(axis=1, keepdims=True)
+    if std == "none":
+        return centred.reshape(-1)
+    ddof = 1 if std == "unbiased" else 0
+    sample = grouped if scale == "group" else grouped.reshape(1, -1)
+    count = sample.shape[1]
+    if count - ddof < 1:  # one sample has no spread: it is centred to 0 and stays 0
+        spread = jnp.zeros((sample.shape[0], 1), jnp.float32)
+    else:
+        spread = jnp.std(sample, axis=1, keepdims=True, ddof=ddof)
+    return (centred / (spread + eps)).reshape(-1)
+
+
+def masked_mean(values: jax.Array, mask: jax.Array) -> jax.Array:
+    """Mean of ``values`` over the entries where ``mask`` is 1 (0 when there are none)."""
+    mask = mask.astype(values.dtype)
+    return jnp.sum(values * mask) / jnp.maximum(jnp.sum(mask), 1.0)
+
+
+def kl_k3(logps: jax.Array, ref_logps: jax.Array) -> jax.Array:
+    """Per-token k3 estimate of KL(pi || pi_ref) from the sampled tokens: ``exp(d) - d - 1``, ``d = ref - logp``.
+
+    Unbiased for samples of pi, never negative, 0 where the two log-probs agree.
+    """
+    d = ref_logps - logps
+    return jnp.exp(d) - d - 1.0
+
+
+def grpo_loss(
+    logps: jax.Array,
+    old_logps: jax.Array,
+    ref_logps: jax.Array | None,
+    advantages: jax.Array,
+    mask: jax.Array,
+    clip_eps: float = 0.2,
+    beta: float = 0.01,
+    aggregation: Aggregation = "token_mean",
+    entropy: jax.Array | None = None,
+    entropy_coeff: float = 0.0,
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """The GRPO loss of one batch and its metrics (see the module docstring).
+
+    ``logps`` ``[rows, tokens]`` are the policy's log-probs of the sampled tokens (the only input
+    differentiated), ``old_logps`` the rollout's, ``ref_logps`` the reference policy's (may be
+    ``None`` when ``beta`` is 0), ``advantages`` ``[rows]``, ``mask`` ``[rows, tokens]`` 1 on the
+    completion tokens; ``entropy`` ``[rows, tokens]`` (optional) the policy's per-token entropy,
+    rewarded with ``entropy_coeff``. Metrics (token means): ``kl``, ``clip_fraction`` (tokens whose
+    clipped term is the one in force), ``ratio_mean``, and ``entropy`` when given.
+    """
+    chex.assert_rank([logps, old_logps, mask], 2)
+    chex.assert_equal_shape([logps, old_logps, mask])
+    chex.assert_shape(advantages, (logps.shape[0],))
+    if beta and ref_logps is None:
+        raise ValueError("beta > 0 needs ref_logps (the reference policy's log-probs)")
+    if aggregation not in ("token_mean", "seq_mean_token_mean"):
+        raise ValueError(f"aggregation must be token_mean or seq_mean_token_mean, got {aggregation!r}")
+    logps = logps.astype(jnp.float32)
+    mask = mask.astype(jnp.float32)
+    old = jax.lax.stop_gradient(old_logps.astype(jnp.float32))
+    adv = jax.lax.stop_gradient(advantages.astype(jnp.float32))[:, None]
+    ratio = jnp.exp(logps - old)
+    clipped_ratio = jnp.clip(ratio, 1.0 - clip_eps, 1.0 + clip_eps)
+    per_token = -jnp.minimum(ratio * adv, clipped_ratio * adv)
+    metrics = {
+        "clip_fraction": masked_mean((((ratio < 1.0 - clip_eps) & (adv < 0)) | ((ratio > 1.0 + clip_eps) & (adv > 0)))
+                                     .astype(jnp.float32), mask),
+        "ratio_mean": masked_mean(ratio, mask),
+    }
+    if ref_logps is not None:
+        kl = kl_k3(logps, jax.lax.stop_gradient(ref_logps.astype(jnp.float32)))
+        metrics["kl"] = masked_mean(kl, mask)
+        if beta:
+            per_token = per_token + beta * kl
+    if entropy is not None:
+        chex.assert_equal_shape([entropy, logps])
+        metrics["entropy"] = masked_mean(entropy.astype(jnp.float32), mask)
+        if entropy_coeff:
+            per_token = per_token - entropy_coeff * entropy.astype(jnp.float32)
+    if aggregation == "token_mean":
+        loss = masked_mean(per_token, mask)
+    else:
+        lengths = mask.sum(axis=1)
+        per_row = jnp.sum(per_token * mask, axis=1) / jnp.maximum(lengths, 1.0)
+        loss = jnp.sum(per_row) / jnp.maximum(jnp.sum(lengths > 0), 1)
+    return loss, metrics
