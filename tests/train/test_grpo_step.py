@@ -190,8 +190,8 @@ def test_micro_batches_accumulate_the_full_batch_gradient(model, first_rollout, 
     chex.assert_trees_all_close(gradient(four_state), gradient(one_state), atol=1e-5)
     chex.assert_trees_all_close(four, one, atol=1e-5)
     assert one_metrics.keys() == four_metrics.keys()
-    for name, value in one_metrics.items():
-        assert four_metrics[name] == pytest.approx(value, rel=1e-5, abs=1e-6), name
+    for name, value in one_metrics.items():  # float32 sums in another order: agreement to 1e-4
+        assert four_metrics[name] == pytest.approx(value, rel=1e-4, abs=1e-6), name
     # the trained adapters differ from the policy that sampled: the comparison covers KL and clipping
     assert one_metrics["kl"] > 1e-3 and one_metrics["clip_fraction"] > 0
     largest = jax.tree.map(lambda g: float(jnp.abs(g).max()), gradient(one_state))

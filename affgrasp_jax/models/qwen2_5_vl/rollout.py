@@ -50,6 +50,9 @@ class SamplerConfig:
     stops for a row at any of ``stop_token_ids`` (the stop token itself is part of the completion
     and its mask); an empty tuple decodes exactly ``max_new_tokens``. ``group_size`` is G, the
     samples per prompt. Prompts are left-padded to the smallest ``prompt_buckets`` length that holds them.
+    ``suppress_vision_tokens`` keeps the model's image/video pad and vision start/end tokens out of
+    completions (a sampled image-pad token would claim image features in a teacher-forced pass);
+    like top-k / top-p it shapes what is drawn, not the log-probs.
     """
 
     max_new_tokens: int = 256
@@ -60,6 +63,7 @@ class SamplerConfig:
     stop_token_ids: tuple[int, ...] = (IM_END, END_OF_TEXT)
     pad_token_id: int = END_OF_TEXT
     prompt_buckets: tuple[int, ...] = (256, 512, 1024, 2048, 4096)
+    suppress_vision_tokens: bool = True
 
     def __post_init__(self) -> None:
         if self.max_new_tokens < 1:
@@ -164,22 +168,27 @@ def draw_from(weights: jax.Array, keys: jax.Array) -> jax.Array:
     return chosen * block + within
 
 
-def sample_step(logits: jax.Array, keys: jax.Array, step: jax.Array, cfg: SamplerConfig) -> tuple[jax.Array, jax.Array]:
+def sample_step(logits: jax.Array, keys: jax.Array, step: jax.Array, cfg: SamplerConfig,
+                suppressed: tuple[int, ...] = ()) -> tuple[jax.Array, jax.Array]:
     """(tokens, log-probs) of one step from float32 ``logits`` (B, V); row i draws with ``fold_in(keys[i], step)``.
 
     Drawing from each row's own key makes a row's samples independent of the batch it sits in
     (prefix-shared vs repeated prompts, sharded vs not). One pass of ``exp`` serves both the draw
-    and the log-probability ``scaled[token] - log sum exp(scaled)``.
+    and the log-probability ``scaled[token] - log sum exp(scaled)``. Tokens in ``suppressed`` are
+    never drawn (nor picked greedily); the log-probs stay those of the full distribution.
     """
     scaled = logits / cfg.logprob_temperature
     top = jnp.max(scaled, axis=-1, keepdims=True)
     weights = jnp.exp(scaled - top)
     log_norm = top[:, 0] + jnp.log(jnp.sum(weights, axis=-1))
+    ids = jnp.asarray(suppressed, jnp.int32)
     if cfg.greedy:
-        tokens = jnp.argmax(logits, axis=-1)
+        tokens = jnp.argmax(logits.at[:, ids].set(-jnp.inf) if suppressed else logits, axis=-1)
     else:
         if cfg.top_k or cfg.top_p < 1:
             weights = jnp.exp(truncate_logits(scaled, cfg.top_k, cfg.top_p) - top)
+        if suppressed:
+            weights = weights.at[:, ids].set(0.0)
         tokens = draw_from(weights, jax.vmap(jax.random.fold_in, (0, None))(keys, step))
     tokens = tokens.astype(jnp.int32)
     return tokens, jnp.take_along_axis(scaled, tokens[:, None], axis=-1)[:, 0] - log_norm
@@ -232,6 +241,9 @@ class RolloutEngine:
         outside = [t for t in (config.pad_token_id, *config.stop_token_ids) if not 0 <= t < vocab]
         if outside:
             raise ValueError(f"pad/stop token ids {outside} are outside the model's vocabulary of {vocab}")
+        vision = (model_config.image_token_id, model_config.video_token_id, model_config.vision_start_token_id,
+                  model_config.vision_end_token_id)
+        self.suppressed = tuple(sorted({t for t in vision if 0 <= t < vocab})) if config.suppress_vision_tokens else ()
         self.num_compilations = 0
         self._buffers: dict[tuple[int, int], KVCache] = {}
         self.prefill = jax.jit(self._prefill)
@@ -283,7 +295,7 @@ class RolloutEngine:
         cache = self._constrain_cache(buffer.replace(index=jnp.zeros((), jnp.int32), prefix=prefix))
         # the own slots are all visible: the causal mask hides those not written yet
         mask = self._constrain(jnp.ones((rows, n), prompt_mask.dtype))
-        token, logprob = sample_step(jnp.repeat(logits, group, axis=0), keys, jnp.asarray(0), cfg)
+        token, logprob = sample_step(jnp.repeat(logits, group, axis=0), keys, jnp.asarray(0), cfg, self.suppressed)
         tokens = jnp.full((rows, n), cfg.pad_token_id, jnp.int32).at[:, 0].set(token)
         logprobs = jnp.zeros((rows, n), jnp.float32).at[:, 0].set(logprob)
         valid = jnp.zeros((rows, n), jnp.int32).at[:, 0].set(1)
@@ -299,7 +311,7 @@ class RolloutEngine:
             out = forward(
                 self.graphdef, *states, input_ids=token[:, None], attention_mask=mask, position_ids=position, cache=cache
             )
-            new, logprob = sample_step(out.logits[:, -1].astype(jnp.float32), keys, step, cfg)
+            new, logprob = sample_step(out.logits[:, -1].astype(jnp.float32), keys, step, cfg, self.suppressed)
             new = jnp.where(finished, cfg.pad_token_id, new)
             tokens = jax.lax.dynamic_update_slice_in_dim(tokens, new[:, None], step, axis=1)
             logprobs = jax.lax.dynamic_update_slice_in_dim(logprobs, jnp.where(finished, 0.0, logprob)[:, None], step, axis=1)

@@ -13,14 +13,16 @@ from flax import nnx
 from affgrasp_jax.config import ConfigError, preset
 from affgrasp_jax.models import lora
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs
-from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig, draw_from, truncate_logits
+from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig, draw_from, sample_step, truncate_logits
 
 torch = pytest.importorskip("torch")
 transformers = pytest.importorskip("transformers")
 
 IMAGE, VISION_START, VISION_END, PAD = 100, 98, 99, 0
 GRIDS = [(1, 4, 4), (1, 4, 8), (1, 4, 4)]
-BASE = SamplerConfig(max_new_tokens=10, pad_token_id=PAD, stop_token_ids=(), prompt_buckets=(16, 32, 48))
+# transformers' generate draws vision tokens too: the parity tests compare without suppressing them
+BASE = SamplerConfig(max_new_tokens=10, pad_token_id=PAD, stop_token_ids=(), prompt_buckets=(16, 32, 48),
+                     suppress_vision_tokens=False)
 STOPS = tuple(range(110, 128))  # about one token in seven stops a row: some rows stop early, some never
 
 
@@ -220,6 +222,28 @@ def test_compilations_bounded_by_buckets(models):
     engine.generate(state, rng.randint(2, 90, (2, 20)))  # the next bucket (32) compiles once more each
     engine.generate(state, rng.randint(2, 90, (2, 30)))
     assert engine.num_compilations == 4
+
+
+def test_vision_tokens_are_never_drawn_but_keep_their_log_probs():
+    vision = (98, 99, 100, 101)
+    logits = jnp.zeros((4000, 128)).at[:, 100].set(3.0)  # the image-pad token is the most likely by far
+    keys = jax.random.split(jax.random.key(2), 4000)
+    tokens, logprobs = sample_step(logits, keys, jnp.asarray(0), BASE, vision)
+    assert not np.isin(np.asarray(tokens), vision).any()
+    np.testing.assert_allclose(np.asarray(logprobs), np.asarray(jax.nn.log_softmax(logits)[0, 0]), rtol=1e-6)
+    greedy = dataclasses.replace(BASE, temperature=0.0)
+    picked, _ = sample_step(logits.at[:, 7].set(1.0), keys[:4], jnp.asarray(0), greedy, vision)
+    assert (np.asarray(picked) == 7).all()  # the best token that is not a vision token
+
+
+def test_the_engine_suppresses_the_models_vision_tokens(models, batch):
+    _, ours, graphdef, state = models
+    cfg = dataclasses.replace(BASE, temperature=3.0, group_size=8, suppress_vision_tokens=True)
+    engine = RolloutEngine(graphdef, ours.config, cfg)
+    assert engine.suppressed == (VISION_START, VISION_END, IMAGE, 101)
+    out = run(engine, state, batch, key=jax.random.key(5))
+    # 240 near-uniform draws over 128 tokens: without suppression about 7 would be vision tokens
+    assert not np.isin(np.asarray(out.completion_ids), engine.suppressed).any()
 
 
 def test_truncation_keeps_top_k_and_the_nucleus():
