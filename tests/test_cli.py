@@ -65,6 +65,7 @@ def test_every_command_flag_is_a_known_config_flag():
         ("grasp",): {"rgb", "depth", "depth_scale", "intrinsics", "extrinsics", "mask", "instruction", "model", "sam",
                      "segment_preset", "candidates", "candidates_frame", "scene_class", "scene_seed"},
         ("train", "sam"): set(), ("quickstart",): set(),
+        ("eval",): {"model", "sam", "data_root", "subsets", "segment_preset", "convention", "batch_size", "limit"},
     }
     found = _flags(build_parser())
     assert {path: dests - outside for path, dests in found.items() if dests - outside or path in sets_config} == sets_config

@@ -113,17 +113,17 @@ class IoUAccumulator:
         self, sample_id: str, pred: np.ndarray | None, gt: np.ndarray, subset: str = "all"
     ) -> IoURecord:
         """Scores one prediction (``None``: failed) against its ground truth; returns its record."""
+        intersection, union = intersection_union(pred, gt)
+        return self.add_counts(sample_id, intersection, union, subset, failed=pred is None)
+
+    def add_counts(self, sample_id: str, intersection: int, union: int, subset: str = "all", *,
+                   failed: bool = False) -> IoURecord:
+        """Adds a sample scored before (its pixel counts, e.g. read back from a results file); the
+        IoU follows this accumulator's convention."""
         if subset == OVERALL:
             raise ValueError(f"subset name {OVERALL!r} is reserved for the summary of all subsets")
-        intersection, union = intersection_union(pred, gt)
-        record = IoURecord(
-            sample_id=sample_id,
-            subset=subset,
-            intersection=intersection,
-            union=union,
-            iou=mask_iou(intersection, union, self.convention),
-            failed=pred is None,
-        )
+        record = IoURecord(sample_id=sample_id, subset=subset, intersection=int(intersection), union=int(union),
+                           iou=mask_iou(intersection, union, self.convention), failed=failed)
         self._append(record)
         return record
 

@@ -1,0 +1,71 @@
+"""``affgrasp eval``: a Qwen2.5-VL + SAM 2 segmenter scored on RAGNet or synthetic subsets.
+
+Every flag sets a field of ``EvalConfig`` (``--data-root`` sets ``data_root``, ``--subsets a,b``
+sets ``subsets``, ``--segment-preset`` picks the preset the ``segment`` fields start from), so the
+saved ``config.yaml`` repeats the run. Running again into the same ``--out`` resumes it.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+from pathlib import Path
+
+from affgrasp_jax import config as C
+from affgrasp_jax.cli.common import FORMATTER, add_config_args, resolve, start
+
+EXAMPLES = """examples:
+  affgrasp eval --model ckpt/qwen --sam ckpt/sam2                       # the synthetic validation subsets
+  affgrasp eval --preset ragnet --data-root /data/ragnet --model ckpt/qwen --sam ckpt/sam2 --out runs/eval
+  affgrasp eval --data-root /data/ragnet --subsets handal_easy,handal_hard --model ckpt/qwen --sam ckpt/sam2 \\
+                --segment-preset visionreasoner --convention visionreasoner limit=100
+  affgrasp eval --config runs/eval/config.yaml --out runs/eval        # repeat, or resume a killed run"""
+
+# flag destination -> the config field it sets
+FIELDS = {"model": "model", "sam": "sam", "data_root": "data_root", "subsets": "subsets",
+          "convention": "convention", "batch_size": "batch_size", "limit": "limit"}
+
+
+def _names(text: str) -> list[str]:
+    return [name.strip() for name in text.split(",") if name.strip()]
+
+
+def add_parser(commands: argparse._SubParsersAction) -> None:
+    """Registers ``eval``; flag defaults are the config's, so a ``--config`` file is not overridden."""
+    from affgrasp_jax.eval.evaluate import EvalConfig
+    from affgrasp_jax.segmentation import SegmentConfig
+
+    evaluate = commands.add_parser("eval", help="gIoU/cIoU of the reasoning segmenter on RAGNet or synthetic subsets",
+                                   epilog=EXAMPLES, formatter_class=FORMATTER)
+    evaluate.add_argument("--model", help="Qwen2.5-VL checkpoint folder (with tokenizer files); sets model")
+    evaluate.add_argument("--sam", help="SAM 2 checkpoint folder; sets sam")
+    evaluate.add_argument("--data-root", help="folder holding the subsets' pickles; sets data_root")
+    evaluate.add_argument("--subsets", type=_names, help="comma-separated subset names; sets subsets")
+    evaluate.add_argument("--segment-preset", choices=C.preset_names(SegmentConfig),
+                          help="segmentation preset the segment fields start from (default: paper)")
+    evaluate.add_argument("--convention", choices=["ragnet", "visionreasoner"], help="IoU convention; sets convention")
+    evaluate.add_argument("--batch-size", type=int, help="samples per segmenter call; sets batch_size")
+    evaluate.add_argument("--limit", type=int, help="score the first N entries of each subset (0: all); sets limit")
+    evaluate.add_argument("--out", type=Path, default=Path("runs/eval"), help="output folder (default: %(default)s)")
+    add_config_args(evaluate, EvalConfig)
+    evaluate.set_defaults(run=run)
+
+
+def run(args: argparse.Namespace) -> int:
+    """``affgrasp eval``."""
+    from affgrasp_jax.eval.evaluate import REPORT_JSON, REPORT_MD, SAMPLES_DIR, EvalConfig, report_markdown, run_eval
+    from affgrasp_jax.segmentation import SegmentConfig
+
+    base = C.preset(EvalConfig, args.preset)
+    if args.segment_preset is not None:
+        base = dataclasses.replace(base, segment=C.preset(SegmentConfig, args.segment_preset))
+    cfg = resolve(args, EvalConfig, {field: getattr(args, flag) for flag, field in FIELDS.items()}, base=base)
+    out = Path(args.out)
+    start(cfg, out)
+    report = run_eval(cfg, out)
+    print(report_markdown(report), end="")
+    for name, row in report["subsets"].items():
+        if row["skips"]:
+            print(f"{name}: skipped " + ", ".join(f"{reason} {n}" for reason, n in row["skips"].items()))
+    print(f"wrote {out / REPORT_JSON}, {out / REPORT_MD} and per-sample records in {out / SAMPLES_DIR}/")
+    return 0

@@ -1,0 +1,245 @@
+"""``affgrasp eval``: a reasoning segmenter scored on RAGNet's evaluation subsets (or the synthetic ones).
+
+Per subset, each sample's instruction goes through ``Segmenter.segment`` and the OR-ed mask is
+scored by the one runner (``runner.score_subset``). Every scored sample is appended as one JSON
+line to ``OUT/samples/<subset>.jsonl`` and flushed, so a killed run resumes: samples found there
+are not recomputed (their I and U are read back, the IoU recomputed under the run's convention)
+and a torn last line is dropped. Resuming assumes the same model and segment settings: evaluate
+another model into another folder. The report is computed from the records, so a resumed run
+reports exactly what an uninterrupted one would.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+from tqdm.auto import tqdm
+
+from affgrasp_jax.config import ConfigError, preset, register_preset, to_dict
+from affgrasp_jax.data.ragnet import SUBSETS, Subset, open_subset
+from affgrasp_jax.data.sample import AffordanceSample, LoadedSample
+from affgrasp_jax.errors import InputError
+from affgrasp_jax.eval.metrics import IoUAccumulator, IoURecord
+from affgrasp_jax.eval.runner import score_subset
+from affgrasp_jax.rl.parsing import answer_content, think_content
+from affgrasp_jax.segmentation import Segmenter, SegmentConfig, SegmentResult
+
+logger = logging.getLogger(__name__)
+
+REPORT_JSON, REPORT_MD, SAMPLES_DIR = "report.json", "report.md", "samples"
+
+RAGNET_MAIN = ("handal_mini", "graspnet_seen", "graspnet_novel", "3doi")
+RAGNET_REASONING = ("handal_easy", "handal_hard", "3doi_reasoning")
+SYNTH_EVAL = ("synth_val_seen", "synth_val_novel", "synth_easy", "synth_hard")
+
+# RAGNet's non-reasoning evaluation pickles carry no text: the instruction is built from the class.
+OBJECT, PART = "{object}", "{part}"
+DEFAULT_PART = "handle"
+# What resuming needs of a record; the others (instruction, reasoning, answer, ...) are for reading.
+_RECORD_KEYS = {"id", "intersection", "union", "failed"}
+
+
+class EvalError(InputError):
+    """A per-sample records file of an earlier run that cannot be resumed from."""
+
+
+@dataclasses.dataclass(frozen=True)
+class EvalConfig:
+    """``affgrasp eval``: which checkpoints, on which subsets, scored how.
+
+    ``model`` is a Qwen2.5-VL checkpoint folder (with tokenizer files), ``sam`` a SAM 2 one;
+    ``subsets`` are names of ``data.ragnet.SUBSETS`` under ``data_root``. ``batch_size`` samples go
+    to the segmenter per call; ``limit`` > 0 scores only the first ``limit`` entries of each subset.
+    A sample without a question or instruction is asked ``instruction_template`` with ``{object}``
+    its class and ``{part}`` its ``aff_parts`` (``handle`` when it has none).
+    """
+
+    model: str = ""
+    sam: str = ""
+    data_root: str = "runs/quickstart/data"
+    subsets: tuple[str, ...] = SYNTH_EVAL
+    segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
+    convention: Literal["ragnet", "visionreasoner"] = "ragnet"
+    batch_size: int = 4
+    limit: int = 0
+    instruction_template: str = "grasp the {part} of the {object}"
+
+    def __post_init__(self) -> None:
+        if not self.subsets:
+            raise ConfigError("subsets is empty: name at least one subset")
+        unknown = [name for name in self.subsets if name not in SUBSETS]
+        if unknown:
+            raise ConfigError(f"unknown subset(s) {', '.join(unknown)}; known: {', '.join(SUBSETS)}")
+        if self.batch_size < 1 or self.limit < 0:
+            raise ConfigError(f"batch_size must be >= 1 and limit >= 0, got {self.batch_size} and {self.limit}")
+
+
+register_preset(EvalConfig, "ragnet")(lambda: EvalConfig(subsets=RAGNET_MAIN + RAGNET_REASONING))
+# Two samples per subset with a short token budget: checks that the checkpoints load and run.
+register_preset(EvalConfig, "smoke")(lambda: EvalConfig(segment=preset(SegmentConfig, "smoke"), limit=2))
+
+
+def is_reasoning(subset: str) -> bool:
+    """Whether ``subset`` is a reasoning set (its index file is one of the ``*reasoning*`` pickles)."""
+    file = SUBSETS[subset].file
+    return file is not None and "reasoning" in file
+
+
+def instruction_of(sample: AffordanceSample, template: str = EvalConfig.instruction_template) -> str:
+    """What the model is asked about ``sample``: its question (reasoning sets) or instruction, else
+    ``template`` filled with its class and parts."""
+    if sample.question:
+        return sample.question
+    part = " and ".join(sample.aff_parts) or DEFAULT_PART
+    return template.replace(OBJECT, sample.object_class).replace(PART, part)
+
+
+def read_records(path: Path) -> list[dict[str, Any]]:
+    """The per-sample records of ``path`` (none if it does not exist).
+
+    Bytes after the last newline are a line torn by a kill mid-write: they are logged and cut off
+    the file, so that appended records start on a line of their own. A complete line that is not a
+    record is an ``EvalError`` naming the file and line.
+    """
+    if not path.exists():
+        return []
+    data = path.read_bytes()
+    body, _, torn = data.rpartition(b"\n")
+    if torn:
+        logger.warning("%s: dropped a torn last line (%d bytes); its sample is scored again", path, len(torn))
+        with path.open("r+b") as handle:
+            handle.truncate(len(data) - len(torn))
+    records = []
+    for number, line in enumerate(body.split(b"\n") if body else [], 1):
+        try:
+            record = json.loads(line)
+        except ValueError:
+            record = None
+        if not (isinstance(record, dict) and _RECORD_KEYS <= record.keys() and isinstance(record["id"], str)
+                and all(type(record[key]) is int for key in ("intersection", "union"))):
+            raise EvalError(f"{path} line {number}: not a sample record (id, intersection, union, failed); "
+                            "delete the file to score its subset again")
+        records.append(record)
+    return records
+
+
+def restored_accumulator(records: list[dict[str, Any]], subset: str, convention: str) -> IoUAccumulator:
+    """An accumulator holding ``records`` (read by ``read_records``) under ``subset``: their I and
+    U as written, the IoU recomputed under ``convention``, failed where the answer gave no mask."""
+    accumulator = IoUAccumulator(convention)
+    for r in records:
+        accumulator.add_counts(r["id"], r["intersection"], r["union"], subset, failed=r["failed"] is not None)
+    return accumulator
+
+
+def _with_samples(subset: Subset, samples: list[AffordanceSample]) -> Subset:
+    """``subset`` restricted to ``samples``, sharing its skip counter (load skips count there)."""
+    return Subset(subset.root, subset.spec, samples, subset.skips, subset.strict)
+
+
+def _record(loaded: LoadedSample, instruction: str, result: SegmentResult, scored: IoURecord) -> dict[str, Any]:
+    return {
+        "id": loaded.sample.sample_id, "instruction": instruction,
+        "reasoning": think_content(result.response), "answer": answer_content(result.response),
+        "format_ok": result.format_ok, "failed": result.failed, "items": len(result.items),
+        "intersection": scored.intersection, "union": scored.union, "iou": scored.iou,
+    }
+
+
+def evaluate_subset(subset: Subset, segmenter: Segmenter, cfg: EvalConfig, path: Path) -> IoUAccumulator:
+    """Scores ``segmenter`` on the selected entries of ``subset``, resuming from and appending to
+    the records file ``path``; returns the accumulator of all its selected samples."""
+    selected = subset.samples[: cfg.limit] if cfg.limit else subset.samples
+    wanted = {sample.sample_id for sample in selected}
+    # records of samples outside the selection (an earlier run with another limit) are not reported
+    done = [r for r in read_records(path) if r["id"] in wanted]
+    done_ids = {r["id"] for r in done}
+    accumulator = restored_accumulator(done, subset.name, cfg.convention)
+    remaining = _with_samples(subset, [s for s in selected if s.sample_id not in done_ids])
+    ious = [record.iou for record in accumulator.records]
+    asked: dict[str, tuple[str, SegmentResult]] = {}
+
+    def predict(batch: list[LoadedSample]) -> list[np.ndarray | None]:
+        instructions = [instruction_of(loaded.sample, cfg.instruction_template) for loaded in batch]
+        results = segmenter.segment([loaded.image for loaded in batch], instructions)
+        asked.update((loaded.sample.sample_id, pair) for loaded, pair in zip(batch, zip(instructions, results)))
+        # None marks the answers that gave nothing to segment: scored I = 0, U = |GT|, counted as failed
+        return [None if result.failed else result.mask for result in results]
+
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("a") as handle, tqdm(total=len(selected), initial=len(done), desc=subset.name, unit="sample",
+                                        dynamic_ncols=True) as bar:
+
+        def on_result(loaded: LoadedSample, _mask: Any, scored: IoURecord) -> None:
+            instruction, result = asked.pop(loaded.sample.sample_id)
+            handle.write(json.dumps(_record(loaded, instruction, result, scored)) + "\n")
+            handle.flush()
+            ious.append(scored.iou)
+            bar.update(1)
+            bar.set_postfix(gIoU=f"{sum(ious) / len(ious):.4f}")
+
+        fresh = score_subset(remaining, predict, convention=cfg.convention, batch_size=cfg.batch_size,
+                             subset_name=subset.name, on_result=on_result)
+    return accumulator.merge(fresh)
+
+
+def run_eval(cfg: EvalConfig, out: str | Path, *, segmenter: Segmenter | None = None) -> dict[str, Any]:
+    """Evaluates into ``out``: ``samples/<subset>.jsonl``, ``report.json`` and ``report.md``.
+
+    Every subset is opened (and the data checked) before the checkpoints are loaded; ``segmenter``
+    replaces ``Segmenter.from_pretrained(cfg.model, cfg.sam, cfg.segment)``. Returns the report:
+    ``convention``, ``subsets`` {name: count, giou, ciou, parse_failures, skips {reason: n}} (giou
+    and ciou None when nothing was scored) and the resolved ``config``.
+    """
+    out = Path(out)
+    subsets = [open_subset(cfg.data_root, name) for name in cfg.subsets]
+    if segmenter is None:
+        if not cfg.model or not cfg.sam:
+            raise ConfigError("model and sam must be set: pass --model QWEN_FOLDER --sam SAM2_FOLDER")
+        segmenter = Segmenter.from_pretrained(cfg.model, cfg.sam, cfg.segment)
+    rows = {}
+    for subset in subsets:
+        accumulator = evaluate_subset(subset, segmenter, cfg, out / SAMPLES_DIR / f"{subset.name}.jsonl")
+        summary = accumulator.summary().get(subset.name)
+        rows[subset.name] = {
+            "count": summary["count"] if summary else 0,
+            "giou": summary["gIoU"] if summary else None,
+            "ciou": summary["cIoU"] if summary else None,
+            "parse_failures": summary["failed"] if summary else 0,
+            "skips": dict(sorted(subset.skips.counts.items())),
+        }
+    report = {"convention": cfg.convention, "subsets": rows, "config": to_dict(cfg)}
+    (out / REPORT_JSON).write_text(json.dumps(report, indent=2) + "\n")
+    (out / REPORT_MD).write_text(report_markdown(report))
+    return report
+
+
+def report_markdown(report: dict[str, Any]) -> str:
+    """The report as the paper lays it out: a table of the main subsets and one of the reasoning
+    subsets, gIoU / cIoU in percent per subset and their plain average over the subsets."""
+    groups = {"Affordance segmentation": [], "Reasoning affordance segmentation": []}
+    for name, row in report["subsets"].items():
+        groups["Reasoning affordance segmentation" if is_reasoning(name) else "Affordance segmentation"].append((name, row))
+    lines = [f"# Evaluation ({report['convention']} convention)"]
+    for title, rows in groups.items():
+        if not rows:
+            continue
+        lines += ["", f"## {title}", "", "| subset | count | gIoU | cIoU | parse failures | skipped |",
+                  "| --- | ---: | ---: | ---: | ---: | ---: |"]
+        lines += [f"| {name} | {row['count']} | {_percent(row['giou'])} | {_percent(row['ciou'])} | "
+                  f"{row['parse_failures']} | {sum(row['skips'].values())} |" for name, row in rows]
+        scored = [row for _, row in rows if row["count"]]
+        average = {key: sum(row[key] for row in scored) / len(scored) if scored else None for key in ("giou", "ciou")}
+        lines.append(f"| **average** | {sum(row['count'] for _, row in rows)} | {_percent(average['giou'])} | "
+                     f"{_percent(average['ciou'])} | {sum(row['parse_failures'] for _, row in rows)} | "
+                     f"{sum(sum(row['skips'].values()) for _, row in rows)} |")
+    return "\n".join(lines) + "\n"
+
+
+def _percent(value: float | None) -> str:
+    return "-" if value is None else f"{100 * value:.1f}"
