@@ -66,6 +66,7 @@ def test_every_command_flag_is_a_known_config_flag():
                      "segment_preset", "candidates", "candidates_frame", "scene_class", "scene_seed"},
         ("train", "sam"): set(), ("quickstart",): set(),
         ("eval",): {"model", "sam", "data_root", "subsets", "segment_preset", "convention", "batch_size", "limit"},
+        ("predict",): {"model", "sam", "segment_preset"},  # and the positional image, instruction
     }
     found = _flags(build_parser())
     assert {path: dests - outside for path, dests in found.items() if dests - outside or path in sets_config} == sets_config

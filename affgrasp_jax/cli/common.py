@@ -4,6 +4,7 @@ the command's own flags), printing and saving the resolved config, and small out
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import json
 import textwrap
 from pathlib import Path
@@ -37,6 +38,24 @@ def resolve(args: argparse.Namespace, cls: type, flags: dict[str, Any], base: An
     extra = [f"{key}={json.dumps(value)}" for key, value in flags.items() if value is not None]
     cfg = C.preset(cls, args.preset) if base is None else base
     return C.layer(cfg, args.config, [*(args.overrides if overrides is None else overrides), *extra])
+
+
+def add_segment_preset(parser: argparse.ArgumentParser) -> None:
+    """``--segment-preset``: the ``SegmentConfig`` preset a config's ``segment`` field starts from."""
+    from affgrasp_jax.segmentation import SegmentConfig
+
+    parser.add_argument("--segment-preset", choices=C.preset_names(SegmentConfig),
+                        help="segmentation preset the segment fields start from (default: paper)")
+
+
+def segment_base(cls: type, args: argparse.Namespace) -> Any:
+    """The ``--preset`` of ``cls`` with its ``segment`` field from ``--segment-preset`` when given."""
+    from affgrasp_jax.segmentation import SegmentConfig
+
+    base = C.preset(cls, args.preset)
+    if args.segment_preset is None:
+        return base
+    return dataclasses.replace(base, segment=C.preset(SegmentConfig, args.segment_preset))
 
 
 def start(cfg: Any, out_dir: str | Path) -> None:

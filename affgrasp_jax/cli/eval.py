@@ -8,11 +8,9 @@ saved ``config.yaml`` repeats the run. Running again into the same ``--out`` res
 from __future__ import annotations
 
 import argparse
-import dataclasses
 from pathlib import Path
 
-from affgrasp_jax import config as C
-from affgrasp_jax.cli.common import FORMATTER, add_config_args, resolve, start
+from affgrasp_jax.cli.common import FORMATTER, add_config_args, add_segment_preset, resolve, segment_base, start
 
 EXAMPLES = """examples:
   affgrasp eval --model ckpt/qwen --sam ckpt/sam2                       # the synthetic validation subsets
@@ -33,7 +31,6 @@ def _names(text: str) -> list[str]:
 def add_parser(commands: argparse._SubParsersAction) -> None:
     """Registers ``eval``; flag defaults are the config's, so a ``--config`` file is not overridden."""
     from affgrasp_jax.eval.evaluate import EvalConfig
-    from affgrasp_jax.segmentation import SegmentConfig
 
     evaluate = commands.add_parser("eval", help="gIoU/cIoU of the reasoning segmenter on RAGNet or synthetic subsets",
                                    epilog=EXAMPLES, formatter_class=FORMATTER)
@@ -41,8 +38,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     evaluate.add_argument("--sam", help="SAM 2 checkpoint folder; sets sam")
     evaluate.add_argument("--data-root", help="folder holding the subsets' pickles; sets data_root")
     evaluate.add_argument("--subsets", type=_names, help="comma-separated subset names; sets subsets")
-    evaluate.add_argument("--segment-preset", choices=C.preset_names(SegmentConfig),
-                          help="segmentation preset the segment fields start from (default: paper)")
+    add_segment_preset(evaluate)
     evaluate.add_argument("--convention", choices=["ragnet", "visionreasoner"], help="IoU convention; sets convention")
     evaluate.add_argument("--batch-size", type=int, help="samples per segmenter call; sets batch_size")
     evaluate.add_argument("--limit", type=int, help="score the first N entries of each subset (0: all); sets limit")
@@ -54,11 +50,8 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """``affgrasp eval``."""
     from affgrasp_jax.eval.evaluate import REPORT_JSON, REPORT_MD, SAMPLES_DIR, EvalConfig, report_markdown, run_eval
-    from affgrasp_jax.segmentation import SegmentConfig
 
-    base = C.preset(EvalConfig, args.preset)
-    if args.segment_preset is not None:
-        base = dataclasses.replace(base, segment=C.preset(SegmentConfig, args.segment_preset))
+    base = segment_base(EvalConfig, args)
     cfg = resolve(args, EvalConfig, {field: getattr(args, flag) for flag, field in FIELDS.items()}, base=base)
     out = Path(args.out)
     start(cfg, out)

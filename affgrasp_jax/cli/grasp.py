@@ -14,8 +14,7 @@ from pathlib import Path
 
 import numpy as np
 
-from affgrasp_jax import config as C
-from affgrasp_jax.cli.common import FORMATTER, add_config_args, resolve, start
+from affgrasp_jax.cli.common import FORMATTER, add_config_args, add_segment_preset, resolve, segment_base, start
 
 EXAMPLES = """examples:
   affgrasp grasp                                   # a synthetic scene: grasp the mug's handle
@@ -39,7 +38,6 @@ FIELDS = {
 def add_parser(commands: argparse._SubParsersAction) -> None:
     """Registers ``grasp``; flag defaults are the config's, so a ``--config`` file is not overridden."""
     from affgrasp_jax.grasp_run import GraspRunConfig
-    from affgrasp_jax.segmentation import SegmentConfig
 
     grasp = commands.add_parser("grasp", help="the best grasp on a masked part of an RGB-D scene (JSON + PNG view)",
                                 epilog=EXAMPLES, formatter_class=FORMATTER,
@@ -54,8 +52,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     grasp.add_argument("--instruction", help="segment the target from this instruction instead of --mask (needs --model, --sam)")
     grasp.add_argument("--model", help="Qwen2.5-VL checkpoint folder (with tokenizer files) for --instruction")
     grasp.add_argument("--sam", help="SAM 2 checkpoint folder for --instruction")
-    grasp.add_argument("--segment-preset", choices=C.preset_names(SegmentConfig),
-                       help="segmentation preset the segment fields start from (default: paper)")
+    add_segment_preset(grasp)
     grasp.add_argument("--candidates", help="grasp candidates: graspnetAPI .npy (N x 17) or Contact-GraspNet .npz")
     grasp.add_argument("--candidates-frame", choices=["camera", "world"],
                        help="frame of the imported candidates (default: camera, as grasp networks write them)")
@@ -79,11 +76,8 @@ def _geometry_shorthand(overrides: list[str]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """``affgrasp grasp``."""
     from affgrasp_jax.grasp_run import GraspRunConfig, load_view, run_grasp
-    from affgrasp_jax.segmentation import SegmentConfig
 
-    base = C.preset(GraspRunConfig, args.preset)
-    if args.segment_preset is not None:
-        base = dataclasses.replace(base, segment=C.preset(SegmentConfig, args.segment_preset))
+    base = segment_base(GraspRunConfig, args)
     flags = {field: getattr(args, flag) for flag, field in FIELDS.items()}
     cfg = resolve(args, GraspRunConfig, flags, base=base, overrides=_geometry_shorthand(args.overrides))
     out = Path(args.out)

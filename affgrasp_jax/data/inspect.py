@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from collections import Counter
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from pathlib import Path
 
 import cv2
@@ -40,6 +40,28 @@ def _fit_text(text: str, width: int) -> str:
     return text + "..."
 
 
+def draw_overlay(image: np.ndarray, mask: np.ndarray, boxes: Iterable[Sequence[float]] = (),
+                 points: Iterable[Sequence[float]] = ()) -> np.ndarray:
+    """``image`` (H, W, 3) uint8 RGB with ``mask`` (H, W) tinted and the ``boxes`` (x1, y1, x2, y2)
+    and ``points`` (x, y), in the image's pixels, drawn on it (a new array)."""
+    image = np.asarray(image)
+    if image.ndim != 3 or image.shape[2] != 3 or image.dtype != np.uint8:
+        raise ValueError(f"image must be (H, W, 3) uint8, got {image.shape} {image.dtype}")
+    mask = as_mask(mask, "mask")
+    if image.shape[:2] != mask.shape:
+        raise ValueError(f"image {image.shape[:2]} and mask {mask.shape} differ in size")
+    tinted = image.astype(np.float32)
+    tinted[mask] = (1 - _MASK_ALPHA) * tinted[mask] + _MASK_ALPHA * _MASK_COLOUR
+    view = np.ascontiguousarray(np.rint(tinted).astype(np.uint8))
+    height, width = mask.shape
+    radius = max(2, max(height, width) // 64)
+    for x1, y1, x2, y2 in boxes:
+        cv2.rectangle(view, (int(x1), int(y1)), (min(int(x2), width - 1), min(int(y2), height - 1)), _BOX_COLOUR, 1)
+    for x, y in points:
+        cv2.circle(view, (int(x), int(y)), radius, _POINT_COLOUR, -1)
+    return view
+
+
 def _draw_cell(loaded: LoadedSample, cell: int) -> np.ndarray:
     """One (cell + CAPTION_HEIGHT, cell, 3) RGB tile: the image fitted into the square with its
     aspect kept and centred, the mask tinted, boxes and points drawn, the caption below."""
@@ -62,21 +84,13 @@ def _draw_cell(loaded: LoadedSample, cell: int) -> np.ndarray:
         mask.astype(np.uint8), (new_w, new_h), interpolation=cv2.INTER_NEAREST
     ).astype(bool)
 
-    tinted = fitted.astype(np.float32)
-    tinted[fitted_mask] = (1 - _MASK_ALPHA) * tinted[fitted_mask] + _MASK_ALPHA * _MASK_COLOUR
-    tile = np.full((cell + CAPTION_HEIGHT, cell, 3), _BACKGROUND, np.uint8)
-    view = tile[y0 : y0 + new_h, x0 : x0 + new_w]
-    view[...] = np.rint(tinted).astype(np.uint8)
-
     def to_cell(v: float) -> int:
         return int(v * scale + 0.5)
 
-    radius = max(2, cell // 64)
-    for prompt in prompts_from_mask(mask):
-        x1, y1, x2, y2 = (to_cell(v) for v in prompt.box)
-        cv2.rectangle(view, (x1, y1), (min(x2, new_w - 1), min(y2, new_h - 1)), _BOX_COLOUR, 1)
-        px, py = (to_cell(v) for v in prompt.point)
-        cv2.circle(view, (px, py), radius, _POINT_COLOUR, -1)
+    prompts = prompts_from_mask(mask)
+    tile = np.full((cell + CAPTION_HEIGHT, cell, 3), _BACKGROUND, np.uint8)
+    tile[y0 : y0 + new_h, x0 : x0 + new_w] = draw_overlay(
+        fitted, fitted_mask, [[to_cell(v) for v in p.box] for p in prompts], [[to_cell(v) for v in p.point] for p in prompts])
 
     question = loaded.sample.question or ""
     lines = (f"{loaded.sample.object_class} | {sample_id}", question)
