@@ -330,7 +330,9 @@ class SynthConfig:
     """The procedural RGB-D affordance dataset, written in RAGNet's layout.
 
     Counts are samples (one target part in one scene); ``novel_classes`` appear only in
-    ``val_novel``, so that split measures generalisation to unseen object classes.
+    ``val_novel``, so that split measures generalisation to unseen object classes. Objects turn
+    about the vertical by a yaw drawn in +-``max_yaw_degrees`` (0: every object faces the same way,
+    the easy end of a curriculum).
     """
 
     seed: int = 0
@@ -344,6 +346,7 @@ class SynthConfig:
     reasoning_hard: int = 24
     min_objects: int = number(1, ge=1)
     max_objects: int = number(4, ge=1)
+    max_yaw_degrees: float = number(180.0, ge=0, le=180)
     novel_classes: tuple[str, ...] = ("scoop", "screwdriver")
     jpeg_quality: int = number(95, le=100)
 

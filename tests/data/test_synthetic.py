@@ -279,6 +279,18 @@ def test_render_is_deterministic_per_generator():
     assert a.target.object_class == b.target.object_class
 
 
+def test_max_yaw_bounds_the_objects_turn_and_keeps_the_default_draws():
+    upright = render_scene(np.random.default_rng(7), ["mug", "hammer"], 96, 72, num_objects=2, max_yaw_degrees=0)
+    assert [o.yaw for o in upright.objects] == [0.0] * len(upright.objects)
+    limited = [render_scene(np.random.default_rng(s), list(CLASSES), 96, 72, max_yaw_degrees=20) for s in range(6)]
+    assert all(abs(o.yaw) <= np.radians(20) for scene in limited for o in scene.objects)
+    # The default (+-180 degrees) draws what the generator drew before the limit existed.
+    default = render_scene(np.random.default_rng(7), ["mug", "ball"], 96, 72)
+    assert [o.yaw for o in default.objects] == [-1.3921929384957314, -2.134950756420826, 1.2065734004313065]
+    assert any(abs(o.yaw) > np.radians(20) for s in range(6)
+               for o in render_scene(np.random.default_rng(s), list(CLASSES), 96, 72).objects)
+
+
 def test_pot_handles_are_two_components_when_both_visible():
     rng = np.random.default_rng(5)
     both_seen = 0

@@ -90,6 +90,7 @@ def render_scene(
     *,
     target_class: str | None = None,
     twin: bool = False,
+    max_yaw_degrees: float = 180.0,
 ) -> SyntheticScene:
     """Draws and renders one tabletop scene whose target part is visible.
 
@@ -97,7 +98,7 @@ def render_scene(
     else drawn from ``classes``). Distractors avoid the target's class unless ``twin`` asks for
     one more object of that class (in another colour) to make the scene ambiguous by class alone.
     ``num_objects`` (default 1-4 drawn) counts the target; distractors that find no free table
-    space are left out. Scenes whose target shows fewer than ``min_target_pixels`` are re-drawn.
+    space are left out. Each object's yaw is drawn in +-``max_yaw_degrees``. Scenes whose target shows fewer than ``min_target_pixels`` are re-drawn.
     """
     classes = list(classes)
     unknown = sorted(set(classes + ([target_class] if target_class else [])) - set(CLASSES))
@@ -109,21 +110,22 @@ def render_scene(
         raise ValueError(f"num_objects must be at least 1, got {num_objects}")
     needed = min_target_pixels(width, height)
     for _ in range(MAX_ATTEMPTS):
-        scene = _try_scene(rng, classes, width, height, num_objects, target_class, twin)
+        scene = _try_scene(rng, classes, width, height, num_objects, target_class, twin, max_yaw_degrees)
         if scene.target_mask.sum() >= needed:
             return scene
     raise RuntimeError(f"no {target_class or 'target'} showed {needed} pixels in {MAX_ATTEMPTS} scenes "
                        f"at {width} x {height}: the image is too small for the objects")
 
 
-def _try_scene(rng, classes, width, height, num_objects, target_class, twin) -> SyntheticScene:
+def _try_scene(rng, classes, width, height, num_objects, target_class, twin, max_yaw_degrees) -> SyntheticScene:
     target_class = target_class or str(rng.choice(classes))
     count = int(rng.integers(1, 5)) if num_objects is None else int(num_objects)
     others = [c for c in classes if c != target_class]
     wanted = [target_class] + ([target_class] if twin else [])
     wanted += [str(rng.choice(others)) for _ in range(count - len(wanted))] if others else []
     K, E, look = _camera(rng, width, height)
-    objects = _layout(rng, wanted, look, spread=0.3 * np.linalg.norm(E[:3, 3] - look))
+    objects = _layout(rng, wanted, look, spread=0.3 * np.linalg.norm(E[:3, 3] - look),
+                      max_yaw=np.radians(max_yaw_degrees))
     surfaces, owners = [], []
     for index, obj in enumerate(objects):
         tint = rng.uniform(0.9, 1.1, 3)  # instance-to-instance colour variation
@@ -161,7 +163,7 @@ def _camera(rng, width, height) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     return K, E, look
 
 
-def _layout(rng, wanted: list[str], look: np.ndarray, spread: float) -> list[SceneObject]:
+def _layout(rng, wanted: list[str], look: np.ndarray, spread: float, max_yaw: float) -> list[SceneObject]:
     """Places objects on the table without interpenetration; colours differ within a class."""
     placed: list[tuple[np.ndarray, float]] = []
     objects: list[SceneObject] = []
@@ -178,7 +180,7 @@ def _layout(rng, wanted: list[str], look: np.ndarray, spread: float) -> list[Sce
             continue  # no room left for this distractor
         used = {o.colour for o in objects if o.object_class == name}
         colour = str(rng.choice([c for c in spec.colours if c not in used] or spec.colours))
-        yaw = float(rng.uniform(-np.pi, np.pi))
+        yaw = float(rng.uniform(-max_yaw, max_yaw))  # np.radians(180) is np.pi: the default draws are unchanged
         rotation, position = yaw_rotation(yaw), np.array([xy[0], xy[1], 0.0])
         target = spec.part(spec.target_part)
         objects.append(SceneObject(

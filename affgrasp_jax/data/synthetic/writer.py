@@ -144,7 +144,7 @@ def _sample(cfg, root: Path, folders, split, split_index, index, targets, pool) 
     twin = difficulty == "hard" and cfg.max_objects >= 2 and rng.random() < 0.5
     count = int(rng.integers(cfg.min_objects, cfg.max_objects + 1))
     scene = render_scene(rng, pool, cfg.width, cfg.height, max(count, 2) if twin else count,
-                         target_class=targets[index % len(targets)], twin=twin)
+                         target_class=targets[index % len(targets)], twin=twin, max_yaw_degrees=cfg.max_yaw_degrees)
     text = describe(rng, scene, difficulty)
     paths = _write_files(scene, folders, f"{split}_{index:05d}", cfg.jpeg_quality)
     record = _record({k: p.relative_to(root).as_posix() for k, p in paths.items()}, scene, text)

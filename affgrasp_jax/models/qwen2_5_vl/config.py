@@ -252,6 +252,23 @@ def tiny() -> Qwen2_5_VLConfig:
     )
 
 
+@register_preset(Qwen2_5_VLConfig, "demo")
+def demo() -> Qwen2_5_VLConfig:
+    """The shipped demo model: trained from scratch on the synthetic data (112 px images, 16 visual tokens,
+    the synthetic tokenizer's 256 ids), small enough to train on a laptop's CPU in about an hour."""
+    return Qwen2_5_VLConfig(
+        vision=VisionConfig(
+            depth=2, hidden_size=64, intermediate_size=128, num_heads=2, window_size=56, fullatt_block_indexes=(1,),
+            out_hidden_size=128,
+        ),
+        text=TextConfig(
+            vocab_size=256, hidden_size=128, intermediate_size=256, num_hidden_layers=2, num_attention_heads=4,
+            num_key_value_heads=2, rope_theta=10000.0, mrope_section=(4, 6, 6),
+        ),
+        image_token_id=100, video_token_id=101, vision_start_token_id=98, vision_end_token_id=99,
+    )
+
+
 @register_preset(Qwen2_5_VLConfig, "bench-small")
 def bench_small() -> Qwen2_5_VLConfig:
     """The model timed by ``bench/forward.py``."""
