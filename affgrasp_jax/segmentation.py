@@ -213,6 +213,15 @@ class QwenResponder:
         self.images = ImageProcessorConfig(fixed_size=(config.input_size, config.input_size))
         self.merge_size = model.config.vision.spatial_merge_size
 
+    def update(self, model: Any) -> None:
+        """Answers with ``model``'s weights (the same architecture) from now on, without recompiling."""
+        from flax import nnx
+
+        from affgrasp_jax.train.sharding import place_state
+
+        state = nnx.state(model)
+        self.state = state if self.mesh is None else place_state(state, self.mesh)
+
     @classmethod
     def from_pretrained(cls, folder: str | Path, config: SegmentConfig, mesh: Mesh | None = None) -> "QwenResponder":
         """The model and tokenizer (with its chat template) of a checkpoint folder, on ``mesh`` if given."""

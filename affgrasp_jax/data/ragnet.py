@@ -190,6 +190,10 @@ class Subset:
     def __len__(self) -> int:
         return len(self.samples)
 
+    def with_samples(self, samples: list[AffordanceSample]) -> "Subset":
+        """This subset holding ``samples`` instead, sharing its skip counter (load skips count there)."""
+        return Subset(self.root, self.spec, samples, self.skips, self.strict, self.keep_empty)
+
     def load(self, index: int) -> LoadedSample | None:
         """The arrays of sample ``index``; ``None`` (a counted skip) or ``DataError`` if strict."""
         sample = self.samples[index]

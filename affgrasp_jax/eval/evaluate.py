@@ -151,11 +151,6 @@ def restored_accumulator(records: list[dict[str, Any]], subset: str, convention:
     return accumulator
 
 
-def _with_samples(subset: Subset, samples: list[AffordanceSample]) -> Subset:
-    """``subset`` restricted to ``samples``, sharing its skip counter (load skips count there)."""
-    return Subset(subset.root, subset.spec, samples, subset.skips, subset.strict, subset.keep_empty)
-
-
 def _record(loaded: LoadedSample, instruction: str, result: SegmentResult, scored: IoURecord) -> dict[str, Any]:
     return {
         "id": loaded.sample.sample_id, "instruction": instruction,
@@ -196,7 +191,7 @@ def evaluate_subset(subset: Subset, answer: Answer, cfg: EvalConfig, out: Path, 
     # every process has read the same records before any is appended, so all shard one remainder
     hosts.wait(f"eval {subset.name}: records read")
     done_ids = {r["id"] for r in done}
-    remaining = _with_samples(subset, [s for s in selected if s.sample_id not in done_ids])
+    remaining = subset.with_samples([s for s in selected if s.sample_id not in done_ids])
     ious = [mask_iou(r["intersection"], r["union"], cfg.convention) for r in done]
     asked: dict[str, tuple[str, SegmentResult]] = {}
 

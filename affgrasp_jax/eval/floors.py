@@ -11,6 +11,7 @@ none). Either box, with its centre as the point, becomes the mask as the model's
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from typing import Callable, Sequence
 
@@ -69,8 +70,17 @@ def check_object_masks(subset: Subset) -> None:
     """``ConfigError`` unless every sample of ``subset`` has a whole-object mask on disk."""
     missing = sum(not object_mask_path(s.mask_path).is_file() for s in subset.samples)
     if missing:
-        raise ConfigError(f"mode=object_box needs each sample's whole-object mask: {missing} of {len(subset)} samples "
-                          f"of {subset.name} have none (only the synthetic data writes them, under synthetic/objects/)")
+        raise ConfigError(f"{subset.name}: {missing} of {len(subset)} samples have no whole-object mask (only the "
+                          f"synthetic data writes them, under synthetic/objects/), needed by mode=object_box and "
+                          f"SAM 2 training on masks=object")
+
+
+def with_object_masks(subset: Subset) -> Subset:
+    """``subset`` with each sample's whole-object mask as its label (``check_object_masks`` first):
+    what a SAM 2 trained as a generic object segmenter learns from."""
+    check_object_masks(subset)
+    return subset.with_samples([dataclasses.replace(s, mask_path=object_mask_path(s.mask_path), class_id=None)
+                                for s in subset.samples])
 
 
 def floor_answer(box_of: BoxOf, mask_from: str, predictor: MaskPredictor | None = None,

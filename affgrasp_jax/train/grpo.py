@@ -46,6 +46,7 @@ from affgrasp_jax.models.qwen2_5_vl.rollout import Rollout, RolloutEngine, Sampl
 from affgrasp_jax.rl.grpo import Scale, Std, group_advantages
 from affgrasp_jax.rl.rewards import COMPONENTS, RewardConfig, score
 from affgrasp_jax.segmentation import SegmentConfig
+from affgrasp_jax.shipped import SHIPPED_SEGMENT
 from affgrasp_jax.train.chat_batches import ChatBatch
 from affgrasp_jax.train.flops import grpo_iteration_flops, measure_matmul_peak
 from affgrasp_jax.train.grpo_step import GrpoStepConfig, make_update_step, prepare_update_batch
@@ -139,6 +140,16 @@ C.register_preset(GrpoTrainConfig, "tiny")(lambda: GrpoTrainConfig(
     sampler=SamplerConfig(max_new_tokens=48, temperature=1.0, group_size=4, prompt_buckets=(128, 256, 512)),
     prompts_per_step=4, steps=8, optim=OptimConfig(learning_rate=1e-3, schedule="constant"),
     log_every=1, checkpoint_every=4, keep_checkpoints=2, sample_every=4, eval_limit=4, eval_batch_size=4,
+))
+# GRPO of the shipped demo model (``model=`` its SFT export): LoRA r8 on the text model, 16 prompts x G = 8
+# at temperature 0.5, the paper's rewards; the rate is the tiny model's, not the paper's 1e-6.
+C.register_preset(GrpoTrainConfig, "demo")(lambda: GrpoTrainConfig(
+    model_preset="demo", lora=LoraConfig(rank=8, alpha=16.0, target=TEXT_LORA_TARGET),
+    synth=C.preset(SynthConfig, "demo-stage2"), segment=SHIPPED_SEGMENT,
+    sampler=SamplerConfig(max_new_tokens=128, temperature=0.5, group_size=8, prompt_buckets=(64, 128)),
+    update=GrpoStepConfig(beta=0.04, temperature=0.5), prompts_per_step=16, steps=200,
+    optim=OptimConfig(learning_rate=1e-3, schedule="cosine", min_lr_ratio=0.1, weight_decay=0.0),
+    log_every=1, checkpoint_every=25, keep_checkpoints=2, sample_every=25, eval_every=25, eval_batch_size=64,
 ))
 
 

@@ -44,6 +44,7 @@ from affgrasp_jax.data.pipeline import make_dataset
 from affgrasp_jax.data.prompts import prompt_arrays, prompts_from_mask
 from affgrasp_jax.data.ragnet import Subset, open_subset
 from affgrasp_jax.data.sample import LoadedSample
+from affgrasp_jax.eval.floors import with_object_masks
 from affgrasp_jax.eval.runner import score_subset
 from affgrasp_jax.models.lora import LoraConfig, apply_lora, split_trainable
 from affgrasp_jax.models.sam2 import MASK_DECODER_LORA_TARGET, Sam2Config, Sam2Model, lora_target
@@ -80,6 +81,9 @@ class SamTrainConfig:
     ``lora.rank=0`` with ``train_extra='^'`` trains every parameter (a full training, e.g. of a
     base model to adapt later). ``mesh`` splits the batch over ``data`` x ``fsdp`` (``batch_size``
     must divide by it) and shards the trained state over ``fsdp``; it may change on resume.
+    ``masks`` is what the prompts ask for and the model learns: the affordance ``part`` (the
+    labels), or the whole ``object`` (the synthetic data's object masks: a generic segmenter, the
+    stand-in for a pretrained SAM 2 to fine-tune on parts later), in training and held-out alike.
     ``eval_every`` adds held-out evaluations during the run (0: before and after only);
     ``max_nonfinite`` non-finite steps in a row stop it (``train.loop``).
     """
@@ -94,6 +98,7 @@ class SamTrainConfig:
     synth: SynthConfig = dataclasses.field(default_factory=SynthConfig)
     train_subset: str = "synth_train"
     eval_subset: str = "synth_val_seen"
+    masks: Literal["part", "object"] = "part"
     batch_size: int = C.number(4, ge=1)
     max_objects: int = C.number(4, ge=1)
     per_component: bool = True
@@ -307,6 +312,12 @@ def train_batches(cfg: SamTrainConfig, subset: Subset, processor: Sam2Processor)
     return iter(make_dataset(subset, data_cfg, image_transform=processor.resize))
 
 
+def run_subsets(cfg: SamTrainConfig, root: str | Path) -> tuple[Subset, Subset]:
+    """The training and held-out subsets of a run under ``root``, labelled by ``cfg.masks``."""
+    subsets = open_subset(root, cfg.train_subset), open_subset(root, cfg.eval_subset)
+    return tuple(map(with_object_masks, subsets)) if cfg.masks == "object" else subsets
+
+
 class SamTrainer:
     """The SAM 2 of one config on one mesh: its trainable split, optimizer, compiled step and predictor.
 
@@ -390,7 +401,7 @@ def train_sam(cfg: SamTrainConfig, out: str | Path, *, stop_after: int | None = 
     started = time.perf_counter()
     resuming = check_resumable(cfg, out / CHECKPOINT_DIR)
     root = data_root(cfg.data_root, cfg.synth, out, resuming)
-    train_subset, eval_subset = open_subset(root, cfg.train_subset), open_subset(root, cfg.eval_subset)
+    train_subset, eval_subset = run_subsets(cfg, root)
     trainer = SamTrainer(cfg, mesh) if trainer is None else trainer
     log.info("mesh data=%d fsdp=%d over %d device(s)", mesh.shape["data"], mesh.shape["fsdp"], mesh.devices.size)
 

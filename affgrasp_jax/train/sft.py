@@ -34,11 +34,12 @@ from jax.sharding import Mesh
 
 from affgrasp_jax import config as C
 from affgrasp_jax.config import SynthConfig
-from affgrasp_jax.data.ragnet import Subset, open_subset
+from affgrasp_jax.data.ragnet import open_subset
 from affgrasp_jax.errors import InputError
 from affgrasp_jax.models.lora import LoraConfig
 from affgrasp_jax.rl.rewards import RewardConfig
 from affgrasp_jax.segmentation import SegmentConfig
+from affgrasp_jax.shipped import SHIPPED_SEGMENT
 from affgrasp_jax.train.chat_batches import ChatBatch
 from affgrasp_jax.train.grpo import TINY_TEMPLATE
 from affgrasp_jax.train.loop import LoopConfig, check_loop, run_loop
@@ -114,6 +115,22 @@ C.register_preset(SftTrainConfig, "tiny")(lambda: SftTrainConfig(
 ))
 
 
+def _demo_sft(stage: str, steps: int, warmup: int) -> SftTrainConfig:
+    """SFT of the shipped demo model on one stage of its curriculum (``config.SynthConfig`` presets
+    ``demo-stage1``: one upright object, ``demo-stage2``: full scenes, ``model=`` stage 1's export)."""
+    return SftTrainConfig(
+        model_preset="demo", train_extra="^", synth=C.preset(SynthConfig, stage), segment=SHIPPED_SEGMENT,
+        batch_size=32, steps=steps, max_target_tokens=128, prompt_buckets=(64, 128),
+        optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=warmup, min_lr_ratio=0.1,
+                          weight_decay=0.0),
+        log_every=25, checkpoint_every=250, keep_checkpoints=2, eval_every=1000, eval_batch_size=64,
+    )
+
+
+C.register_preset(SftTrainConfig, "demo-stage1")(lambda: _demo_sft("demo-stage1", 20000, 200))
+C.register_preset(SftTrainConfig, "demo-stage2")(lambda: _demo_sft("demo-stage2", 10000, 100))
+
+
 def loop_config(cfg: SftTrainConfig, steps: int) -> LoopConfig:
     """The run-loop settings of ``cfg`` over ``steps`` steps."""
     return LoopConfig(steps=steps, log_every=cfg.log_every, checkpoint_every=cfg.checkpoint_every,
@@ -184,12 +201,6 @@ def cot_targets(path: str | Path, input_size: int) -> dict[str, str]:
     return targets
 
 
-def with_samples(subset: Subset, keep: set[str]) -> Subset:
-    """``subset`` holding only the samples whose id is in ``keep``."""
-    return Subset(subset.root, subset.spec, [s for s in subset.samples if s.sample_id in keep], subset.skips,
-                  subset.strict)
-
-
 # --------------------------------------------------------------------------------------------
 # The trainer
 
@@ -246,7 +257,7 @@ def train_sft(cfg: SftTrainConfig, out: str | Path, *, stop_after: int | None = 
     train_subset = open_subset(root, cfg.train_subset)
     targets = cot_targets(cfg.cot, cfg.segment.input_size) if cfg.cot else None
     if targets is not None:
-        train_subset = with_samples(train_subset, set(targets))
+        train_subset = train_subset.with_samples([s for s in train_subset.samples if s.sample_id in targets])
         log.info("%d of the %s samples have a CoT record in %s", len(train_subset), cfg.train_subset, cfg.cot)
     if len(train_subset) < cfg.batch_size:
         raise InputError(f"{len(train_subset)} training sample(s) in {cfg.train_subset}"

@@ -24,6 +24,7 @@ from affgrasp_jax.data.synthetic import (
     min_target_pixels,
     object_mask_path,
     render_scene,
+    scene_of,
 )
 from affgrasp_jax.data.synthetic.catalogue import COLOURS
 from affgrasp_jax.data.synthetic.shapes import Box, Capsule, Cylinder, Ellipsoid, frame_from_axis
@@ -91,6 +92,19 @@ def test_same_seed_gives_identical_bytes(roots):
     a, b = _files(roots["a"]), _files(roots["b"])
     assert a.keys() == b.keys()
     assert [k for k in a if a[k] != b[k]] == []
+
+
+def test_scene_of_renders_the_written_sample(roots):
+    root, cfg = roots["a"], TINY
+    records = pickle.load(open(root / "synth_reasoning_train.pkl", "rb"))
+    for index in (0, len(records) - 1):
+        scene = scene_of(cfg, "reasoning_train", index)
+        written = read_mask(root / records[index]["mask_path"])
+        np.testing.assert_array_equal(scene.target_mask, written)
+        assert scene.target.object_class == records[index]["task_object_class"]
+        assert scene.target.part_primitives(scene.target.target_part)
+    with pytest.raises(ConfigError, match="reasoning_train has 4 samples, no sample 4"):
+        scene_of(cfg, "reasoning_train", 4)
 
 
 def test_other_seed_gives_other_data(roots):

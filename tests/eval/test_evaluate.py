@@ -286,7 +286,7 @@ def test_object_box_floor_needs_whole_object_masks(cfg, synth_root, tmp_path):
     import shutil
 
     root = shutil.copytree(synth_root, tmp_path / "data", ignore=shutil.ignore_patterns("objects"))
-    with pytest.raises(C.ConfigError, match="whole-object mask: 6 of 6 samples of synth_val_seen"):
+    with pytest.raises(C.ConfigError, match="synth_val_seen: 6 of 6 samples have no whole-object mask"):
         run_eval(dataclasses.replace(cfg, data_root=str(root), mode="object_box"), tmp_path / "out")
 
 

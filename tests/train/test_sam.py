@@ -20,8 +20,10 @@ from affgrasp_jax.errors import CheckpointError
 from affgrasp_jax.models.lora import split_trainable
 from affgrasp_jax.models.sam2.processing import Sam2Processor
 from affgrasp_jax.train.metrics import read_metrics
+from affgrasp_jax.data.sample import read_mask
+from affgrasp_jax.data.synthetic import object_mask_path
 from affgrasp_jax.train.sam import (JitterConfig, SamTrainConfig, SamTrainer, build_model, jitter, prepare_batch,
-                                    prompt_targets, train_batches, train_sam)
+                                    prompt_targets, run_subsets, train_batches, train_sam)
 from affgrasp_jax.train.sharding import place_batch
 
 
@@ -185,6 +187,18 @@ def test_training_pixels_are_the_inference_preprocessing_bit_for_bit(cfg):
     for row, index in enumerate(batch["index"]):
         want, _ = processor.preprocess([subset.load(int(index)).image])
         np.testing.assert_array_equal(pixel_values[row], want[0], err_msg=f"sample {index}")
+
+
+def test_masks_object_trains_and_scores_on_the_whole_objects(cfg):
+    parts, part_eval = run_subsets(cfg, cfg.data_root)
+    objects, object_eval = run_subsets(dataclasses.replace(cfg, masks="object"), cfg.data_root)
+    assert [s.sample_id for s in objects.samples] == [s.sample_id for s in parts.samples]
+    assert object_eval.name == part_eval.name == cfg.eval_subset
+    for index in range(len(parts)):
+        part, whole = parts.load(index).mask, objects.load(index).mask
+        np.testing.assert_array_equal(whole, read_mask(object_mask_path(parts.samples[index].mask_path)))
+        assert whole.sum() > part.sum() or parts.samples[index].aff_parts == ("whole",)
+        assert not (part & ~whole).any()  # the part lies inside its object
 
 
 def test_run_writes_metrics_curves_eval_and_config(full_run, cfg):

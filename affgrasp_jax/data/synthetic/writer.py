@@ -98,15 +98,11 @@ def generate(cfg: SynthConfig, root: str | Path) -> dict[str, Any]:
     root = Path(root)
     summary: dict[str, Any] = {"samples": {}, "classes": {}}
     scenes: dict[str, list[list[str]]] = {}
-    for split_index, split in enumerate(SPLITS):
+    for split in SPLITS:
         targets = novel if split == "val_novel" else seen
-        pool = seen + novel if split == "val_novel" else seen
         folders = _prepare_folders(root, split)
-        # Targets cycle through the classes in an order of the split's own, so that small
-        # splits do not all start with the same classes.
-        order = [str(c) for c in np.random.default_rng([cfg.seed, split_index, _ORDER]).permutation(targets)]
-        samples = [_sample(cfg, root, folders, split, split_index, i, order, pool)
-                   for i in range(getattr(cfg, split))]
+        order, pool = _split_classes(cfg, split, seen, novel)
+        samples = [_sample(cfg, root, folders, split, i, order, pool) for i in range(getattr(cfg, split))]
         records = [record for record, _ in samples]
         scenes[split] = [objects for _, objects in samples]
         payload = _val_dict(records, targets) if split in _VAL_DICT_SPLITS else records
@@ -137,14 +133,40 @@ def _prepare_folders(root: Path, split: str) -> dict[str, Path]:
     return folders
 
 
-def _sample(cfg, root: Path, folders, split, split_index, index, targets, pool) -> tuple[dict, list[str]]:
-    rng = np.random.default_rng([cfg.seed, split_index, _SAMPLE, index])
+def _split_classes(cfg: SynthConfig, split: str, seen: list[str], novel: list[str]) -> tuple[list[str], list[str]]:
+    """The order the targets of ``split`` cycle through, and the classes its scenes draw from."""
+    targets = novel if split == "val_novel" else seen
+    # An order of the split's own, so that small splits do not all start with the same classes.
+    order = [str(c) for c in np.random.default_rng([cfg.seed, SPLITS.index(split), _ORDER]).permutation(targets)]
+    return order, seen + novel if split == "val_novel" else seen
+
+
+def _render(cfg: SynthConfig, split: str, index: int, targets: list[str],
+            pool: list[str]) -> tuple[np.random.Generator, SyntheticScene, str]:
+    """Sample ``index``'s random stream after rendering, its scene and its question difficulty."""
+    rng = np.random.default_rng([cfg.seed, SPLITS.index(split), _SAMPLE, index])
     difficulty = _REASONING.get(split, "plain") or ("easy" if rng.random() < 0.5 else "hard")
     # Hard questions may face a same-class twin that only colour or position tells apart.
     twin = difficulty == "hard" and cfg.max_objects >= 2 and rng.random() < 0.5
     count = int(rng.integers(cfg.min_objects, cfg.max_objects + 1))
     scene = render_scene(rng, pool, cfg.width, cfg.height, max(count, 2) if twin else count,
                          target_class=targets[index % len(targets)], twin=twin, max_yaw_degrees=cfg.max_yaw_degrees)
+    return rng, scene, difficulty
+
+
+def scene_of(cfg: SynthConfig, split: str, index: int) -> SyntheticScene:
+    """The scene of sample ``index`` of ``split`` exactly as ``generate(cfg, ...)`` renders it, with what
+    its files do not keep: each object's parts as world primitives (the ground truth of a grasp)."""
+    if split not in SPLITS:
+        raise ConfigError(f"unknown synthetic split {split!r}; splits: {', '.join(SPLITS)}")
+    if not 0 <= index < getattr(cfg, split):
+        raise ConfigError(f"{split} has {getattr(cfg, split)} samples, no sample {index}")
+    seen, novel = class_split(cfg)
+    return _render(cfg, split, index, *_split_classes(cfg, split, seen, novel))[1]
+
+
+def _sample(cfg, root: Path, folders, split, index, targets, pool) -> tuple[dict, list[str]]:
+    rng, scene, difficulty = _render(cfg, split, index, targets, pool)
     text = describe(rng, scene, difficulty)
     paths = _write_files(scene, folders, f"{split}_{index:05d}", cfg.jpeg_quality)
     record = _record({k: p.relative_to(root).as_posix() for k, p in paths.items()}, scene, text)
