@@ -1,0 +1,116 @@
+"""The paper's grasp-order comparison on synthetic scenes, judged by the ground truth.
+
+On each scene both orders of :func:`~affgrasp_jax.grasp.pipeline.grasp_scene` run on the same
+mask: ``"paper"`` (candidates from the whole scene, then the mask's 3D IoU) and
+``"affordancenet"`` (the cloud cropped by the mask first). Each order's top-ranked grasp is
+judged by :func:`~affgrasp_jax.grasp.success.grasp_success`; an order that returns no grasp
+fails that scene with the reason ``"no_grasp"``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from typing import Sequence
+
+import numpy as np
+
+from affgrasp_jax.data.synthetic.catalogue import CLASSES
+from affgrasp_jax.data.synthetic.scene import SyntheticScene, render_scene
+from affgrasp_jax.grasp.config import GraspConfig
+from affgrasp_jax.grasp.filtering import Gripper
+from affgrasp_jax.grasp.pipeline import grasp_scene
+from affgrasp_jax.grasp.success import REASONS, SuccessCriteria, grasp_success, ground_truth_cloud
+
+MODES = ("paper", "affordancenet")
+OUTCOMES = REASONS + ("no_grasp",)
+FAILURES = OUTCOMES[1:]
+
+
+def synthetic_scenes(
+    count: int, width: int = 112, height: int = 112, seed: int = 0, classes: Sequence[str] | None = None
+) -> list[SyntheticScene]:
+    """``count`` tabletop scenes with objects of ``classes`` (default all); scene ``i`` depends
+    only on ``(seed, i)``, so a longer run starts with the scenes of a shorter one."""
+    classes = list(CLASSES) if classes is None else list(classes)
+    return [render_scene(np.random.default_rng([seed, i]), classes, width, height) for i in range(count)]
+
+
+def compare_orders(
+    scenes: int | Sequence[SyntheticScene] = 16,
+    *,
+    width: int = 112,
+    height: int = 112,
+    seed: int = 0,
+    classes: Sequence[str] | None = None,
+    masks: Sequence[np.ndarray | None] | None = None,
+    cfg: GraspConfig = GraspConfig(),
+    criteria: SuccessCriteria = SuccessCriteria(),
+) -> dict:
+    """Success of each order's best grasp over ``scenes`` (a count to render, or the scenes).
+
+    ``masks[i]`` (default: each scene's ground-truth ``target_mask``) is what both orders get
+    on scene ``i``; success is always judged against the scene's true target part. ``cfg``
+    sets everything but ``mode`` (sampler size, voxel, erosion). Returns a plain dict: per order
+    the success rate of the best grasp, the count of each outcome (``outcomes``, success
+    included) and of each failure (``failures``), the scenes with no grasp, the rate at which
+    any returned grasp succeeds (affordancenet's order returns more grasps: not a like-for-like
+    figure) and seconds; then one row per scene. Keys starting with ``seconds`` are timings,
+    the rest is deterministic.
+    """
+    if isinstance(scenes, int):
+        scenes = synthetic_scenes(scenes, width, height, seed, classes)
+    scenes = list(scenes)
+    if masks is not None and len(masks) != len(scenes):
+        raise ValueError(f"got {len(masks)} masks for {len(scenes)} scenes")
+    gripper = Gripper(cfg.finger_width, cfg.finger_length, cfg.approach_dist)
+    orders = {mode: {"reasons": [], "any_success": 0, "seconds": 0.0} for mode in MODES}
+    rows = []
+    start = time.perf_counter()
+    for index, scene in enumerate(scenes):
+        mask = scene.target_mask if masks is None or masks[index] is None else masks[index]
+        cloud = ground_truth_cloud(scene, criteria)
+        row = {"index": index, "class": scene.target.object_class, "objects": len(scene.objects),
+               "mask_pixels": int(np.count_nonzero(mask))}
+        for mode in MODES:
+            tick = time.perf_counter()
+            result = grasp_scene(scene.depth, scene.K, mask, scene.E, cfg=dataclasses.replace(cfg, mode=mode))
+            orders[mode]["seconds"] += time.perf_counter() - tick
+            if result.status != "ok":
+                reason, any_success = "no_grasp", False
+            else:
+                outcome = grasp_success(scene, result, criteria, gripper, cloud)
+                reason, any_success = str(outcome.reasons[0]), bool(outcome.success.any())
+            orders[mode]["reasons"].append(reason)
+            orders[mode]["any_success"] += any_success
+            row[mode] = reason
+        rows.append(row)
+    elapsed = time.perf_counter() - start
+    n = max(len(scenes), 1)
+    report = {"scenes": len(scenes), "image_size": list(scenes[0].depth.shape[::-1]) if scenes else None,
+              "orders": {}, "per_scene": rows, "seconds_per_scene": elapsed / n}
+    for mode, state in orders.items():
+        reasons = np.array(state["reasons"], dtype=str)
+        report["orders"][mode] = {
+            "success_rate": float(np.mean(reasons == "success")) if len(reasons) else 0.0,
+            "successes": int(np.sum(reasons == "success")),
+            "outcomes": {reason: int(np.sum(reasons == reason)) for reason in OUTCOMES},
+            "failures": {reason: int(np.sum(reasons == reason)) for reason in FAILURES},
+            "no_grasp_scenes": np.flatnonzero(reasons == "no_grasp").tolist(),
+            "any_success_rate": state["any_success"] / n,
+            "seconds_per_scene": state["seconds"] / n,
+        }
+    return report
+
+
+def format_comparison(report: dict) -> str:
+    """The per-order figures of a :func:`compare_orders` report as a plain-text table."""
+    header = ["order", "success", "any grasp ok", *FAILURES, "s/scene"]
+    lines = [header]
+    for mode, figures in report["orders"].items():
+        lines.append([mode, f"{figures['success_rate']:.2f}", f"{figures['any_success_rate']:.2f}",
+                      *(str(figures["failures"][r]) for r in FAILURES), f"{figures['seconds_per_scene']:.2f}"])
+    widths = [max(len(line[k]) for line in lines) for k in range(len(header))]
+    size = "x".join(map(str, report["image_size"] or []))
+    title = f"{report['scenes']} scenes at {size}, {report['seconds_per_scene']:.2f} s per scene in all"
+    return "\n".join([title] + ["  ".join(c.ljust(w) for c, w in zip(line, widths)) for line in lines])
