@@ -10,13 +10,17 @@ substitutes for the released checkpoints: ``affgrasp predict``, ``eval``, ``gras
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
+from typing import Any, TypeVar
 
 from affgrasp_jax.errors import CheckpointError
 from affgrasp_jax.segmentation import SegmentConfig
 
 CHECKPOINTS = Path(__file__).with_name("checkpoints")
 MODEL_CARD = CHECKPOINTS / "MODEL_CARD.md"
+
+T = TypeVar("T")
 
 SHIPPED: dict[str, str] = {
     "qwen-sft": "Qwen2.5-VL (demo preset) after the cold-start SFT on template reasoning",
@@ -48,3 +52,18 @@ def shipped_folder(name: str) -> Path:
 def or_shipped(folder: str | Path | None, name: str) -> str:
     """``folder`` when one is named, else the shipped checkpoint ``name``'s folder."""
     return str(folder) if folder else str(shipped_folder(name))
+
+
+def with_shipped_models(cfg: T) -> T:
+    """``cfg`` (a config with ``model``, ``sam`` and ``segment`` fields) with the shipped final models
+    (``qwen-grpo``, ``sam2``) in place of the folders it leaves empty; with the shipped Qwen2.5-VL
+    comes the way it was asked in training (``SHIPPED_SEGMENT``), unless ``cfg.segment`` was changed
+    from the default."""
+    changes: dict[str, Any] = {}
+    if not cfg.model:
+        changes["model"] = str(shipped_folder("qwen-grpo"))
+        if cfg.segment == SegmentConfig():
+            changes["segment"] = SHIPPED_SEGMENT
+    if not cfg.sam:
+        changes["sam"] = str(shipped_folder("sam2"))
+    return dataclasses.replace(cfg, **changes)

@@ -74,6 +74,7 @@ def test_every_command_flag_is_a_known_config_flag():
         ("predict",): {"model", "sam", "segment_preset", "sam_prompt", "depth", "depth_scale", "intrinsics",
                        "extrinsics", "candidates", "candidates_frame"},  # and the positional image, instruction
         ("plan",): {"model", "topology", "mesh", "search"},
+        ("demo",): {"length"},  # --quick / --long pick the preset
     }
     found = _flags(build_parser())
     assert {path: dests - outside for path, dests in found.items() if dests - outside or path in sets_config} == sets_config
@@ -273,7 +274,6 @@ def test_grasp_from_an_instruction_with_random_checkpoints(tiny_segmenter_folder
     scene = ["--depth", str(out / "scene_depth.npy"), "--intrinsics", str(out / "scene_K.json"), "--depth-scale", "1"]
     for argv, message in [
         (["--instruction", "x", "--model", qwen, "--sam", sam, "--mask", str(out / "scene_mask.png"), *scene], "alternatives"),
-        (["--instruction", "x", "--model", qwen], "sam (--sam), a SAM 2 checkpoint folder"),
         (["--model", qwen, "--sam", sam], "used only with instruction (--instruction)"),
         (["--instruction", "  ", "--model", qwen, "--sam", sam], "instruction (--instruction) is empty"),
         (["--instruction", "x", "--model", qwen, "--sam", sam, *scene], "set rgb (--rgb) with depth"),

@@ -83,7 +83,7 @@ def test_the_command_runs_and_its_config_repeats_it(folders, image_file, tmp_pat
 
 @pytest.mark.parametrize(("args", "message"), [
     (["predict", "missing.png", "x", "--model", "q", "--sam", "s"], "missing.png"),
-    (["predict", "scene.png"], "needs instruction, model, sam"),
+    (["predict", "scene.png"], "needs instruction"),
 ])
 def test_bad_input_is_one_line(args, message, tmp_path, capsys, monkeypatch):
     monkeypatch.chdir(tmp_path)

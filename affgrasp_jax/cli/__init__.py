@@ -14,7 +14,7 @@ import sys
 from typing import Callable
 
 from affgrasp_jax import __version__
-from affgrasp_jax.cli import data, grasp, metrics, plan, predict, quickstart, train
+from affgrasp_jax.cli import data, demo, grasp, metrics, plan, predict, quickstart, train
 from affgrasp_jax.cli import eval as eval_cli
 from affgrasp_jax.cli.common import FORMATTER
 from affgrasp_jax.errors import InputError
@@ -32,7 +32,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--version", action="version", version=f"affgrasp-jax {__version__}")
     parser.add_argument("-v", "--verbose", action="store_true", help="log every skipped sample")
     commands = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
-    for group in (data, metrics, eval_cli, predict, grasp, train, plan, quickstart):
+    for group in (demo, data, metrics, eval_cli, predict, grasp, train, plan, quickstart):
         group.add_parser(commands)
     return parser
 

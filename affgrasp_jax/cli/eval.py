@@ -65,11 +65,14 @@ def run(args: argparse.Namespace) -> int:
                                             report_markdown, run_eval)
 
     from affgrasp_jax.eval.hosts import Hosts
+    from affgrasp_jax.shipped import with_shipped_models
 
     start_hosts(args)
     hosts = Hosts.of_jax()
     base = segment_base(EvalConfig, args)
     cfg = resolve(args, EvalConfig, {field: getattr(args, flag) for flag, field in FIELDS.items()}, base=base)
+    if cfg.mode == "model":
+        cfg = with_shipped_models(cfg)
     out = Path(args.out)
     if hosts.primary:
         start(cfg, out)

@@ -80,10 +80,13 @@ def geometry_shorthand(overrides: list[str]) -> list[str]:
 def run(args: argparse.Namespace) -> int:
     """``affgrasp grasp``."""
     from affgrasp_jax.grasp_run import GraspRunConfig, load_view, run_grasp
+    from affgrasp_jax.shipped import with_shipped_models
 
     base = segment_base(GraspRunConfig, args)
     flags = {field: getattr(args, flag) for flag, field in FIELDS.items()}
     cfg = resolve(args, GraspRunConfig, flags, base=base, overrides=geometry_shorthand(args.overrides))
+    if cfg.instruction is not None:
+        cfg = with_shipped_models(cfg)
     out = Path(args.out)
     cfg, view = load_view(cfg, out)
     if view.scene is not None:

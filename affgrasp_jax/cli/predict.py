@@ -53,12 +53,15 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
 def run(args: argparse.Namespace) -> int:
     """``affgrasp predict``."""
     from affgrasp_jax.cli.grasp import geometry_shorthand, print_grasps
-    from affgrasp_jax.predict import PredictConfig, run_predict
+    from affgrasp_jax.predict import PredictConfig, check_predict, run_predict
     from affgrasp_jax.rl.parsing import answer_content, think_content
+    from affgrasp_jax.shipped import with_shipped_models
 
     base = segment_base(PredictConfig, args)
     flags = {field: getattr(args, flag) for flag, field in FIELDS.items()}
     cfg = resolve(args, PredictConfig, flags, base=base, overrides=geometry_shorthand(args.overrides))
+    check_predict(cfg, needs_checkpoints=False)
+    cfg = with_shipped_models(cfg)
     start(cfg, args.out)
     done = run_predict(cfg, args.out)
     result = done.result

@@ -1,0 +1,58 @@
+"""``DemoConfig``: what ``affgrasp demo`` generates, which models it trains afresh, and how it scores them."""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Literal
+
+from affgrasp_jax import config as C
+from affgrasp_jax.config import SynthConfig
+from affgrasp_jax.grasp.config import GraspConfig
+from affgrasp_jax.shipped import SHIPPED_SEGMENT
+from affgrasp_jax.segmentation import SegmentConfig
+from affgrasp_jax.train.grpo import GrpoTrainConfig
+from affgrasp_jax.train.sam import SamTrainConfig
+from affgrasp_jax.train.sft import SftTrainConfig
+from affgrasp_jax.train.sharding import MeshConfig
+
+Stage = Literal["sft", "grpo", "sam"]
+STAGES: tuple[Stage, ...] = ("sft", "grpo", "sam")
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoConfig:
+    """``affgrasp demo``: synthetic data -> models -> the ablation in miniature -> grasps.
+
+    ``synth`` is the demo's own synthetic dataset (its ``seed`` is one the shipped models never
+    trained on). ``sft_model``, ``grpo_model``, ``sam_base`` and ``sam`` are the checkpoint folders
+    of the ablation's stages; empty means the shipped ones (``affgrasp_jax.shipped``).
+    ``retrain`` names the stages trained afresh in the run, each from the stage before it: ``sft``
+    from random weights (``sft``'s config), ``grpo`` from the SFT model, ``sam`` (LoRA on the part
+    masks) from the SAM 2 base; a stage not retrained still runs ``grpo_check_steps`` GRPO steps
+    from the SFT model, to show the trainer at work (0: none). The models answer as ``segment``
+    says. ``eval_limit`` > 0 scores only the first samples of each subset. ``grasp_scenes`` scenes
+    of ``synth_val_seen`` are grasped in both candidate orders with ``grasp``'s geometry.
+    """
+
+    synth: SynthConfig = dataclasses.field(default_factory=lambda: C.preset(SynthConfig, "demo"))
+    sft_model: str = ""
+    grpo_model: str = ""
+    sam_base: str = ""
+    sam: str = ""
+    retrain: tuple[Stage, ...] = ()
+    sft: SftTrainConfig = dataclasses.field(default_factory=lambda: C.preset(SftTrainConfig, "demo-stage2"))
+    grpo: GrpoTrainConfig = dataclasses.field(default_factory=lambda: C.preset(GrpoTrainConfig, "demo"))
+    sam_train: SamTrainConfig = dataclasses.field(default_factory=lambda: C.preset(SamTrainConfig, "demo-parts"))
+    grpo_check_steps: int = C.number(4, ge=0)
+    segment: SegmentConfig = SHIPPED_SEGMENT
+    eval_limit: int = C.number(0, ge=0)
+    subsets: tuple[str, ...] = ("synth_val_seen", "synth_val_novel", "synth_easy", "synth_hard")
+    grasp_scenes: int = C.number(16, ge=0)
+    grasp: GraspConfig = dataclasses.field(default_factory=lambda: C.preset(GraspConfig, "fast"))
+    seed: int = 0
+    mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)
+
+
+C.register_preset(DemoConfig, "quick")(DemoConfig)
+C.register_preset(DemoConfig, "default")(lambda: DemoConfig(retrain=("grpo", "sam")))
+C.register_preset(DemoConfig, "long")(lambda: DemoConfig(retrain=STAGES))

@@ -1,0 +1,71 @@
+"""The demo's grasp stage: the paper's candidate order against AffordanceNet's on the predicted masks.
+
+The scenes are the first ``DemoConfig.grasp_scenes`` samples of ``synth_val_seen``, re-rendered
+(``data.synthetic.scene_of``) for the geometry their files do not keep, so each chosen grasp is
+judged against the true parts (``grasp.success``). Both orders run on the masks the last ablation
+row predicted, and again on the true masks (what the orders do with a perfect segmenter).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+
+from affgrasp_jax.data.ragnet import open_subset
+from affgrasp_jax.data.sample import AffordanceSample, read_mask
+from affgrasp_jax.data.synthetic import scene_of
+from affgrasp_jax.eval.evaluate import MASKS_DIR, SAMPLES_DIR, read_records
+from affgrasp_jax.grasp.compare import compare_orders
+from affgrasp_jax.grasp.pipeline import grasp_scene
+from affgrasp_jax.grasp.view import render_grasp_view, write_png
+
+SUBSET, SPLIT = "synth_val_seen", "val_seen"
+VIEWS = 4  # scenes drawn into PNG views
+BOX_COLOUR, POINT_COLOUR = (0, 160, 255), (255, 255, 0)
+
+
+def sample_index(sample: AffordanceSample) -> int:
+    """The split index of a synthetic sample (its files are ``<split>_<index>.*``)."""
+    return int(Path(sample.mask_path).stem.rsplit("_", 1)[1])
+
+
+def predicted_mask(eval_dir: Path, sample: AffordanceSample, shape: tuple[int, int]) -> np.ndarray:
+    """The mask an ablation row wrote for ``sample`` (all False where it wrote none: an unparsed answer)."""
+    path = eval_dir / MASKS_DIR / SUBSET / f"{sample.sample_id}.png"
+    return read_mask(path) if path.is_file() else np.zeros(shape, bool)
+
+
+def grasp_rows(cfg: Any, data: Path, eval_dir: Path, views: Path) -> dict[str, Any]:
+    """``compare_orders`` on the predicted and on the true masks of ``cfg.grasp_scenes`` scenes; PNG views."""
+    samples = open_subset(data, SUBSET).samples[: cfg.grasp_scenes]
+    scenes = [scene_of(cfg.synth, SPLIT, sample_index(s)) for s in samples]
+    masks = [predicted_mask(eval_dir, s, scene.target_mask.shape) for s, scene in zip(samples, scenes)]
+    predicted = compare_orders(scenes, masks=masks, cfg=cfg.grasp)
+    truth = compare_orders(scenes, cfg=cfg.grasp)
+    records = {r["id"]: r for r in read_records(eval_dir / SAMPLES_DIR / f"{SUBSET}.jsonl")}
+    drawn = [write_view(views / f"{s.sample_id}.png", scene, mask, records.get(s.sample_id), cfg.grasp)
+             for s, scene, mask in list(zip(samples, scenes, masks))[:VIEWS]]
+    return {"scenes": len(scenes), "orders": predicted["orders"], "true_masks": truth["orders"],
+            "per_scene": predicted["per_scene"], "views": [str(p) for p in drawn]}
+
+
+def write_view(path: Path, scene: Any, mask: np.ndarray, record: dict[str, Any] | None, grasp_cfg: Any) -> Path:
+    """The scene with the predicted mask, its boxes and points, the true part outlined, and the
+    paper order's chosen grasp."""
+    result = grasp_scene(scene.depth, scene.K, mask, scene.E, cfg=dataclasses.replace(grasp_cfg, mode="paper"))
+    image = render_grasp_view(scene.rgb, scene.K, mask, result.grasps[:1], scene.E, others=0,
+                              finger_length=grasp_cfg.finger_length, finger_width=grasp_cfg.finger_width)
+    contours, _ = cv2.findContours(scene.target_mask.astype(np.uint8), cv2.RETR_EXTERNAL, cv2.CHAIN_APPROX_NONE)
+    cv2.drawContours(image, contours, -1, (255, 255, 255), 1)
+    for box in (record or {}).get("boxes", []):
+        x1, y1, x2, y2 = (int(round(v)) for v in box)
+        cv2.rectangle(image, (x1, y1), (x2, y2), BOX_COLOUR, 1)
+    for x, y in (record or {}).get("points", []):
+        cv2.circle(image, (int(round(x)), int(round(y))), 2, POINT_COLOUR, -1)
+    scale = max(1, 336 // max(image.shape[:2]))  # small images are enlarged to be seen
+    image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
+    return write_png(path, image)

@@ -1,0 +1,196 @@
+"""``run_demo``: the whole system on a laptop, instruction -> reasoning -> box and point -> mask -> grasp.
+
+Five stages, each a call into the same library the commands use:
+
+1. data: the demo's synthetic dataset (``DemoConfig.synth``, a seed the shipped models never saw);
+2. models: the shipped checkpoints, or the stages of ``retrain`` trained afresh (``train_sft``,
+   ``train_grpo``, ``train_sam``), plus a few GRPO steps from the SFT model when GRPO is not retrained;
+3. the ablation: ``run_eval`` of every row (two floors, then the model after each training stage)
+   on the synthetic evaluation subsets, one compiled Qwen2.5-VL and one SAM 2 for all rows;
+4. grasps: the last row's masks on scenes of ``synth_val_seen``, grasped in the paper's order
+   (full-scene candidates, then the mask's 3D IoU) and in AffordanceNet's (the cloud cropped by the
+   mask first), judged against the scenes' ground-truth geometry (``grasp.success``);
+5. the summary: ``summary.md``, ``report.json`` and PNG views of masks, boxes, points and grasps.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from pathlib import Path
+from typing import Any, Callable
+
+from affgrasp_jax.data.synthetic import generate
+from affgrasp_jax.demo.config import DemoConfig
+from affgrasp_jax.demo.grasps import grasp_rows
+from affgrasp_jax.demo.summary import ABLATION, summary_markdown
+from affgrasp_jax.durable import write_atomic, write_json
+from affgrasp_jax.eval.evaluate import EvalConfig, run_eval
+from affgrasp_jax.segmentation import QwenResponder, Segmenter, local_mesh
+from affgrasp_jax.shipped import or_shipped
+
+REPORT, SUMMARY = "report.json", "summary.md"
+Log = Callable[[str], None]
+
+
+@dataclasses.dataclass(frozen=True)
+class DemoModels:
+    """The checkpoint folders of the ablation's stages, and the reports of the runs that made any."""
+
+    base: str
+    sft: str
+    grpo: str
+    sam_base: str
+    sam: str
+    runs: dict[str, Any]
+
+
+def run_demo(cfg: DemoConfig, out: str | Path, log: Log = print) -> dict[str, Any]:
+    """Runs the demo into ``out``; returns its report (also ``out/report.json``; ``out/summary.md``).
+
+    ``log`` gets one line per stage. The report holds the dataset summary, the models and their
+    training runs, ``ablation`` {row: {subset: count, giou, ciou, parse_failures}}, ``grasp`` (the
+    success of each candidate order, with the failure reasons) and the seconds of each stage.
+    """
+    out = Path(out)
+    seconds: dict[str, float] = {}
+    clock = time.perf_counter()
+
+    def lap(stage: str) -> float:
+        nonlocal clock
+        now = time.perf_counter()
+        seconds[stage] = round(now - clock, 2)
+        clock = now
+        return seconds[stage]
+
+    data = out / "data"
+    synth = generate(cfg.synth, data)
+    log(f"[1/5] data: {synth['total']} synthetic samples (seed {cfg.synth.seed}) under {data} ({lap('data'):.0f} s)")
+    models = demo_models(cfg, out, data, log)
+    log(f"[2/5] models: {', '.join(models.runs) or 'the shipped ones'} trained in this run ({lap('models'):.0f} s)")
+    ablation = run_ablation(cfg, out, data, models)
+    log(f"[3/5] ablation: {len(ablation)} rows on {', '.join(cfg.subsets)} ({lap('ablation'):.0f} s)")
+    last = ABLATION[-1][0]
+    grasp = grasp_rows(cfg, data, out / "eval" / _slug(last), out / "views") if cfg.grasp_scenes else {}
+    log(f"[4/5] grasps: {grasp.get('scenes', 0)} scenes, both candidate orders ({lap('grasp'):.0f} s)")
+    report = {"synthetic": synth, "models": dataclasses.asdict(models), "ablation": ablation, "grasp": grasp,
+              "seconds": seconds}
+    markdown = summary_markdown(report, cfg)
+    write_json(out / REPORT, report)
+    write_atomic(out / SUMMARY, markdown)
+    log(f"[5/5] summary: {out / SUMMARY} ({lap('summary'):.0f} s)")
+    report["seconds"] = seconds
+    write_json(out / REPORT, report)
+    return report
+
+
+# --------------------------------------------------------------------------------------------
+# Models
+
+
+def demo_models(cfg: DemoConfig, out: Path, data: Path, log: Log = print) -> DemoModels:
+    """The folders of every stage: retrained into ``out`` where ``cfg.retrain`` says, else named or shipped."""
+    from affgrasp_jax.train.grpo import train_grpo
+    from affgrasp_jax.train.sam import train_sam
+    from affgrasp_jax.train.sft import train_sft
+
+    runs: dict[str, Any] = {}
+    base = write_base_model(cfg, out / "models" / "base")
+    if "sft" in cfg.retrain:
+        runs["sft"] = train_sft(dataclasses.replace(cfg.sft, mesh=cfg.mesh), out / "sft")
+        sft = str(out / "sft" / "model")
+        log(f"      SFT from random weights: {_held_out(runs['sft'])}")
+    else:
+        sft = or_shipped(cfg.sft_model, "qwen-sft")
+    grpo_cfg = dataclasses.replace(cfg.grpo, model=sft, data_root=str(data), mesh=cfg.mesh)
+    if "grpo" in cfg.retrain:
+        runs["grpo"] = train_grpo(grpo_cfg, out / "grpo")
+        grpo = str(out / "grpo" / "model")
+        log(f"      GRPO from the SFT model: {_held_out(runs['grpo'])}")
+    else:
+        grpo = or_shipped(cfg.grpo_model, "qwen-grpo")
+        if cfg.grpo_check_steps:
+            check = dataclasses.replace(grpo_cfg, steps=cfg.grpo_check_steps, eval_subset="", export="none",
+                                        checkpoint_every=cfg.grpo_check_steps, eval_every=0, sample_every=0,
+                                        optim=dataclasses.replace(grpo_cfg.optim, warmup_steps=0))
+            runs["grpo_check"] = train_grpo(check, out / "grpo_check")
+            log(f"      {cfg.grpo_check_steps} GRPO steps from the SFT model: "
+                f"{runs['grpo_check']['mean_step_s']:.1f} s a step")
+    sam_base = or_shipped(cfg.sam_base, "sam2-base")
+    if "sam" in cfg.retrain:
+        runs["sam"] = train_sam(dataclasses.replace(cfg.sam_train, model=sam_base, data_root=str(data), mesh=cfg.mesh),
+                                out / "sam")
+        sam = str(out / "sam" / "model")
+        before, after = runs["sam"]["eval"]["before"], runs["sam"]["eval"]["after"]
+        log(f"      SAM 2 LoRA on the part masks: held-out gIoU {before['gIoU']:.3f} -> {after['gIoU']:.3f}")
+    else:
+        sam = or_shipped(cfg.sam, "sam2")
+    return DemoModels(base=base, sft=sft, grpo=grpo, sam_base=sam_base, sam=sam, runs=runs)
+
+
+def write_base_model(cfg: DemoConfig, folder: Path) -> str:
+    """The ablation's first row: the SFT model's architecture with random weights (seed ``cfg.seed``),
+    saved with the synthetic tokenizer as any checkpoint is."""
+    from flax import nnx
+
+    from affgrasp_jax import config as C
+    from affgrasp_jax.data.synthetic.tokenizer import write_tokenizer
+    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+
+    model = Qwen2_5_VLForConditionalGeneration(C.preset(Qwen2_5_VLConfig, cfg.sft.model_preset), rngs=nnx.Rngs(cfg.seed))
+    model.save_pretrained(folder)
+    write_tokenizer(folder)
+    return str(folder)
+
+
+def _held_out(report: dict[str, Any]) -> str:
+    """A trainer report's held-out accuracy before -> after, as one phrase."""
+    record = report.get("eval") or {}
+    if "before" not in record or "after" not in record:
+        return "no held-out evaluation"
+    return f"held-out accuracy {record['before']['accuracy']:.3f} -> {record['after']['accuracy']:.3f}"
+
+
+# --------------------------------------------------------------------------------------------
+# The ablation
+
+
+def run_ablation(cfg: DemoConfig, out: Path, data: Path, models: DemoModels) -> dict[str, dict[str, Any]]:
+    """``run_eval`` of every row of ``summary.ABLATION`` into ``out/eval/<row>``; returns {row: subsets}.
+
+    The model rows share one compiled Qwen2.5-VL and one SAM 2: each row swaps the weights in.
+    """
+    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration
+    from affgrasp_jax.models.sam2 import Sam2Model
+    from affgrasp_jax.models.sam2.predictor import Sam2Predictor
+
+    base_cfg = EvalConfig(data_root=str(data), subsets=cfg.subsets, segment=cfg.segment, limit=cfg.eval_limit,
+                          batch_size=cfg.segment.batch_size, mesh=cfg.mesh)
+    responder: QwenResponder | None = None
+    predictor: Sam2Predictor | None = None
+    rows: dict[str, dict[str, Any]] = {}
+    for name, qwen_stage, sam_stage, mode in ABLATION:
+        row_cfg = dataclasses.replace(base_cfg, mode=mode)
+        segmenter = None
+        if mode == "model":
+            qwen_folder, sam_folder = getattr(models, qwen_stage), getattr(models, sam_stage)
+            row_cfg = dataclasses.replace(row_cfg, model=qwen_folder, sam=sam_folder)
+            qwen = Qwen2_5_VLForConditionalGeneration.from_pretrained(qwen_folder, dtype=cfg.segment.dtype)
+            sam = Sam2Model.from_pretrained(sam_folder)
+            if responder is None:
+                from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer
+
+                responder = QwenResponder(qwen, load_tokenizer(qwen_folder), cfg.segment, local_mesh(cfg.mesh))
+                predictor = Sam2Predictor(sam, image_batch=cfg.segment.batch_size)
+            else:
+                responder.update(qwen)
+                predictor.update(sam)
+            segmenter = Segmenter(responder, predictor, cfg.segment)
+        report = run_eval(row_cfg, out / "eval" / _slug(name), segmenter=segmenter)
+        rows[name] = report["subsets"]
+    return rows
+
+
+def _slug(name: str) -> str:
+    """A row name as a folder name."""
+    return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_").replace("__", "_")

@@ -1,0 +1,113 @@
+"""``affgrasp demo`` end to end on tiny named checkpoints: data, models, the ablation, grasps, the summary."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import sys
+from pathlib import Path
+
+import pytest
+
+from affgrasp_jax import config as C
+from affgrasp_jax.cli import main
+from affgrasp_jax.config import SynthConfig
+from affgrasp_jax.demo import DemoConfig, run_demo
+from affgrasp_jax.demo.run import write_base_model
+from affgrasp_jax.demo.summary import ABLATION, MODEL_ROWS, stage_notes
+from affgrasp_jax.shipped import SHIPPED_SEGMENT
+from affgrasp_jax.train.grpo import GrpoTrainConfig
+
+sys.path.insert(0, str(Path(__file__).parent))
+from tiny_segmenter import write_tiny_sam  # noqa: E402
+
+SUBSETS = ("synth_val_seen", "synth_val_novel", "synth_easy", "synth_hard")
+
+
+@pytest.fixture(scope="module")
+def tiny_demo(tmp_path_factory) -> tuple[DemoConfig, Path, dict]:
+    root = tmp_path_factory.mktemp("demo")
+    base = C.preset(DemoConfig, "quick")
+    cfg = dataclasses.replace(
+        base, sft=dataclasses.replace(base.sft, model_preset="tiny"),
+        synth=SynthConfig(seed=1, width=112, height=112, train=8, reasoning_train=0, val_seen=4, val_novel=2,
+                          reasoning_easy=2, reasoning_hard=2),
+        grpo=dataclasses.replace(C.preset(GrpoTrainConfig, "tiny"), segment=SHIPPED_SEGMENT),
+        segment=dataclasses.replace(SHIPPED_SEGMENT, max_new_tokens=8, batch_size=4),
+        grpo_check_steps=1, eval_limit=2, grasp_scenes=2)
+    qwen = write_base_model(cfg, root / "qwen")
+    sam = str(write_tiny_sam(root / "sam"))
+    cfg = dataclasses.replace(cfg, sft_model=qwen, grpo_model=qwen, sam_base=sam, sam=sam)
+    lines: list[str] = []
+    report = run_demo(cfg, root / "out", log=lines.append)
+    return cfg, root / "out", report | {"lines": lines}
+
+
+def test_every_stage_reports_and_the_folder_holds_its_outputs(tiny_demo):
+    cfg, out, report = tiny_demo
+    assert [line[:5] for line in report["lines"] if line.startswith("[")] == [f"[{i}/5]" for i in range(1, 6)]
+    assert set(report["seconds"]) == {"data", "models", "ablation", "grasp", "summary"}
+    assert report["models"]["sft"] == cfg.sft_model and report["models"]["sam"] == cfg.sam
+    check = report["models"]["runs"]["grpo_check"]
+    assert check["step"] == 1 and not check["stopped"]
+    assert (out / "grpo_check" / "metrics.jsonl").is_file()
+    assert json.loads((out / "report.json").read_text())["ablation"] == report["ablation"]
+    assert C.from_dict(DemoConfig, C.to_dict(cfg)) == cfg
+
+
+def test_the_ablation_scores_every_row_on_every_subset(tiny_demo):
+    _, out, report = tiny_demo
+    assert list(report["ablation"]) == [name for name, *_ in ABLATION]
+    for name, rows in report["ablation"].items():
+        assert list(rows) == list(SUBSETS)
+        for subset, row in rows.items():
+            assert row["count"] == 2, (name, subset)
+            assert row["giou"] is not None and 0.0 <= row["giou"] <= 1.0
+    # random tiny models in 8 tokens never finish an answer: every model row fails to parse
+    for name in MODEL_ROWS:
+        assert all(row["parse_failures"] == row["count"] for row in report["ablation"][name].values())
+        assert report["ablation"][name]["synth_val_seen"]["giou"] == 0.0
+    # the floors answer every sample with a box
+    assert report["ablation"]["object box (floor)"]["synth_val_seen"]["giou"] > 0.0
+
+
+def test_grasps_compare_both_orders_on_the_predicted_and_the_true_masks(tiny_demo):
+    _, out, report = tiny_demo
+    grasp = report["grasp"]
+    assert grasp["scenes"] == 2 and set(grasp["orders"]) == set(grasp["true_masks"]) == {"paper", "affordancenet"}
+    for orders in (grasp["orders"], grasp["true_masks"]):
+        for row in orders.values():
+            assert sum(row["outcomes"].values()) == 2 and row["successes"] == row["outcomes"]["success"]
+    # the models' masks are empty (nothing parsed): no order finds a grasp on them
+    assert all(row["outcomes"]["no_grasp"] == 2 for row in grasp["orders"].values())
+    assert len(grasp["views"]) == 2 and all(Path(p).stat().st_size > 0 for p in grasp["views"])
+
+
+def test_the_summary_is_the_table_the_report_holds(tiny_demo):
+    _, out, report = tiny_demo
+    text = (out / "summary.md").read_text()
+    for name in report["ablation"]:
+        assert f"| {name} |" in text
+    assert "| paper |" in text and "| affordancenet |" in text
+    assert "no gain" in text  # random models: no stage helps, and the summary says so
+
+
+def test_stage_notes_say_why_a_stage_did_not_help():
+    def row(giou, failures):
+        return {"s": {"count": 10, "giou": giou, "ciou": giou, "parse_failures": failures}}
+
+    ablation = {name: row(0.2, 0) for name, *_ in ABLATION}
+    ablation |= {MODEL_ROWS[0]: row(0.0, 10), MODEL_ROWS[1]: row(0.3, 2), MODEL_ROWS[2]: row(0.25, 5),
+                 MODEL_ROWS[3]: row(0.25, 5)}
+    notes = stage_notes(ablation)
+    assert notes[0].startswith(f"- {MODEL_ROWS[1]}: mean gIoU 0.000 -> 0.300") and "no gain" not in notes[0]
+    assert "fewer answers parse" in notes[1]
+    assert "parse as often" in notes[2]
+    assert notes[-1] == "- The last row is above the better floor (0.250 against 0.200)."
+
+
+def test_cli_flags_and_bad_configs_are_one_line(tmp_path, capsys):
+    assert main(["demo", "--quick", "--preset", "long", "--out", str(tmp_path)]) == 2
+    assert "--quick is the quick preset" in capsys.readouterr().err
+    assert main(["demo", "--out", str(tmp_path), "retrain=[sft,rl]"]) == 2
+    assert "retrain[1]: 'rl' is not one of 'sft', 'grpo', 'sam'" in capsys.readouterr().err
