@@ -13,7 +13,6 @@ from affgrasp_jax import config as C
 from affgrasp_jax.cli import main
 from affgrasp_jax.config import SynthConfig
 from affgrasp_jax.demo import DemoConfig, run_demo
-from affgrasp_jax.demo.run import write_base_model
 from affgrasp_jax.demo.summary import ABLATION, MODEL_ROWS, stage_notes
 from affgrasp_jax.shipped import SHIPPED_SEGMENT
 from affgrasp_jax.train.grpo import GrpoTrainConfig
@@ -24,20 +23,34 @@ from tiny_segmenter import write_tiny_sam  # noqa: E402
 SUBSETS = ("synth_val_seen", "synth_val_novel", "synth_easy", "synth_hard")
 
 
+def write_synthetic_qwen(folder: Path, text_layers: int, seed: int) -> str:
+    """A random ``tiny``-preset Qwen2.5-VL with ``text_layers`` decoder layers and the synthetic tokenizer."""
+    from flax import nnx
+
+    from affgrasp_jax.data.synthetic.tokenizer import write_tokenizer
+    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+
+    tiny = C.preset(Qwen2_5_VLConfig, "tiny")
+    config = dataclasses.replace(tiny, text=dataclasses.replace(tiny.text, num_hidden_layers=text_layers))
+    Qwen2_5_VLForConditionalGeneration(config, rngs=nnx.Rngs(seed)).save_pretrained(folder)
+    write_tokenizer(folder)
+    return str(folder)
+
+
 @pytest.fixture(scope="module")
 def tiny_demo(tmp_path_factory) -> tuple[DemoConfig, Path, dict]:
     root = tmp_path_factory.mktemp("demo")
-    base = C.preset(DemoConfig, "quick")
+    # the "GRPO model" has another architecture than the "SFT model" (and the base made from it):
+    # the ablation compiles one model per architecture
+    sft, grpo = write_synthetic_qwen(root / "sft", 2, seed=1), write_synthetic_qwen(root / "grpo", 1, seed=2)
+    sam = str(write_tiny_sam(root / "sam"))
     cfg = dataclasses.replace(
-        base, sft=dataclasses.replace(base.sft, model_preset="tiny"),
+        C.preset(DemoConfig, "quick"), sft_model=sft, grpo_model=grpo, sam_base=sam, sam=sam,
         synth=SynthConfig(seed=1, width=112, height=112, train=8, reasoning_train=0, val_seen=4, val_novel=2,
                           reasoning_easy=2, reasoning_hard=2),
         grpo=dataclasses.replace(C.preset(GrpoTrainConfig, "tiny"), segment=SHIPPED_SEGMENT),
         segment=dataclasses.replace(SHIPPED_SEGMENT, max_new_tokens=8, batch_size=4),
         grpo_check_steps=1, eval_limit=2, grasp_scenes=2)
-    qwen = write_base_model(cfg, root / "qwen")
-    sam = str(write_tiny_sam(root / "sam"))
-    cfg = dataclasses.replace(cfg, sft_model=qwen, grpo_model=qwen, sam_base=sam, sam=sam)
     lines: list[str] = []
     report = run_demo(cfg, root / "out", log=lines.append)
     return cfg, root / "out", report | {"lines": lines}
@@ -48,6 +61,8 @@ def test_every_stage_reports_and_the_folder_holds_its_outputs(tiny_demo):
     assert [line[:5] for line in report["lines"] if line.startswith("[")] == [f"[{i}/5]" for i in range(1, 6)]
     assert set(report["seconds"]) == {"data", "models", "ablation", "grasp", "summary"}
     assert report["models"]["sft"] == cfg.sft_model and report["models"]["sam"] == cfg.sam
+    base = json.loads((out / "models" / "base" / "config.json").read_text())
+    assert base == json.loads((Path(cfg.sft_model) / "config.json").read_text())  # the SFT model's architecture
     check = report["models"]["runs"]["grpo_check"]
     assert check["step"] == 1 and not check["stopped"]
     assert (out / "grpo_check" / "metrics.jsonl").is_file()

@@ -6,7 +6,7 @@ Five stages, each a call into the same library the commands use:
 2. models: the shipped checkpoints, or the stages of ``retrain`` trained afresh (``train_sft``,
    ``train_grpo``, ``train_sam``), plus a few GRPO steps from the SFT model when GRPO is not retrained;
 3. the ablation: ``run_eval`` of every row (two floors, then the model after each training stage)
-   on the synthetic evaluation subsets, one compiled Qwen2.5-VL and one SAM 2 for all rows;
+   on the synthetic evaluation subsets, one compiled model per architecture for all rows;
 4. grasps: the last row's masks on scenes of ``synth_val_seen``, grasped in the paper's order
    (full-scene candidates, then the mask's 3D IoU) and in AffordanceNet's (the cloud cropped by the
    mask first), judged against the scenes' ground-truth geometry (``grasp.success``);
@@ -95,13 +95,13 @@ def demo_models(cfg: DemoConfig, out: Path, data: Path, log: Log = print) -> Dem
     from affgrasp_jax.train.sft import train_sft
 
     runs: dict[str, Any] = {}
-    base = write_base_model(cfg, out / "models" / "base")
     if "sft" in cfg.retrain:
         runs["sft"] = train_sft(dataclasses.replace(cfg.sft, mesh=cfg.mesh), out / "sft")
         sft = str(out / "sft" / "model")
         log(f"      SFT from random weights: {_held_out(runs['sft'])}")
     else:
         sft = or_shipped(cfg.sft_model, "qwen-sft")
+    base = write_base_model(sft, out / "models" / "base", cfg.seed)
     grpo_cfg = dataclasses.replace(cfg.grpo, model=sft, data_root=str(data), mesh=cfg.mesh)
     if "grpo" in cfg.retrain:
         runs["grpo"] = train_grpo(grpo_cfg, out / "grpo")
@@ -128,18 +128,18 @@ def demo_models(cfg: DemoConfig, out: Path, data: Path, log: Log = print) -> Dem
     return DemoModels(base=base, sft=sft, grpo=grpo, sam_base=sam_base, sam=sam, runs=runs)
 
 
-def write_base_model(cfg: DemoConfig, folder: Path) -> str:
-    """The ablation's first row: the SFT model's architecture with random weights (seed ``cfg.seed``),
-    saved with the synthetic tokenizer as any checkpoint is."""
+def write_base_model(sft: str | Path, folder: Path, seed: int = 0) -> str:
+    """The ablation's first row: the SFT model's architecture (its ``config.json``) with random
+    weights (``seed``), saved with the SFT model's tokenizer as any checkpoint is."""
     from flax import nnx
 
-    from affgrasp_jax import config as C
-    from affgrasp_jax.data.synthetic.tokenizer import write_tokenizer
-    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
+    from affgrasp_jax.models.hf_checkpoint import read_config
+    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration, from_hf_config
+    from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer
 
-    model = Qwen2_5_VLForConditionalGeneration(C.preset(Qwen2_5_VLConfig, cfg.sft.model_preset), rngs=nnx.Rngs(cfg.seed))
+    model = Qwen2_5_VLForConditionalGeneration(read_config(sft, from_hf_config), rngs=nnx.Rngs(seed))
     model.save_pretrained(folder)
-    write_tokenizer(folder)
+    load_tokenizer(sft).save_pretrained(str(folder))
     return str(folder)
 
 
@@ -158,16 +158,17 @@ def _held_out(report: dict[str, Any]) -> str:
 def run_ablation(cfg: DemoConfig, out: Path, data: Path, models: DemoModels) -> dict[str, dict[str, Any]]:
     """``run_eval`` of every row of ``summary.ABLATION`` into ``out/eval/<row>``; returns {row: subsets}.
 
-    The model rows share one compiled Qwen2.5-VL and one SAM 2: each row swaps the weights in.
+    Rows whose models share an architecture share one compiled model: each row swaps its weights in.
     """
     from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration
+    from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer
     from affgrasp_jax.models.sam2 import Sam2Model
     from affgrasp_jax.models.sam2.predictor import Sam2Predictor
 
     base_cfg = EvalConfig(data_root=str(data), subsets=cfg.subsets, segment=cfg.segment, limit=cfg.eval_limit,
                           batch_size=cfg.segment.batch_size, mesh=cfg.mesh)
-    responder: QwenResponder | None = None
-    predictor: Sam2Predictor | None = None
+    responders: dict[Any, QwenResponder] = {}  # one compiled model per architecture
+    predictors: dict[Any, Sam2Predictor] = {}
     rows: dict[str, dict[str, Any]] = {}
     for name, qwen_stage, sam_stage, mode in ABLATION:
         row_cfg = dataclasses.replace(base_cfg, mode=mode)
@@ -177,15 +178,16 @@ def run_ablation(cfg: DemoConfig, out: Path, data: Path, models: DemoModels) -> 
             row_cfg = dataclasses.replace(row_cfg, model=qwen_folder, sam=sam_folder)
             qwen = Qwen2_5_VLForConditionalGeneration.from_pretrained(qwen_folder, dtype=cfg.segment.dtype)
             sam = Sam2Model.from_pretrained(sam_folder)
-            if responder is None:
-                from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer
-
-                responder = QwenResponder(qwen, load_tokenizer(qwen_folder), cfg.segment, local_mesh(cfg.mesh))
-                predictor = Sam2Predictor(sam, image_batch=cfg.segment.batch_size)
+            if qwen.config in responders:
+                responders[qwen.config].update(qwen)
             else:
-                responder.update(qwen)
-                predictor.update(sam)
-            segmenter = Segmenter(responder, predictor, cfg.segment)
+                responders[qwen.config] = QwenResponder(qwen, load_tokenizer(qwen_folder), cfg.segment,
+                                                        local_mesh(cfg.mesh))
+            if sam.config in predictors:
+                predictors[sam.config].update(sam)
+            else:
+                predictors[sam.config] = Sam2Predictor(sam, image_batch=cfg.segment.batch_size)
+            segmenter = Segmenter(responders[qwen.config], predictors[sam.config], cfg.segment)
         report = run_eval(row_cfg, out / "eval" / _slug(name), segmenter=segmenter)
         rows[name] = report["subsets"]
     return rows
