@@ -198,6 +198,17 @@ def tiny() -> Sam2Config:
     )
 
 
+@register_preset(Sam2Config, "demo")
+def demo() -> Sam2Config:
+    """The SAM 2 of ``affgrasp demo``: ``tiny``'s layers (360 k parameters, 1.4 MB of float32 safetensors)
+    at a 256-pixel input, for the synthetic data's 112 px images, trained from random weights on a CPU.
+
+    The mask decoder predicts at a quarter of the input: at 128 px a target part of a 112 px scene
+    (about 10 x 10 pixels) spans 3 x 3 cells of the predicted mask, at 256 px about 6 x 6.
+    """
+    return for_image_size(tiny(), 256)
+
+
 
 # --------------------------------------------------------------------------------------------
 # transformers' config.json <-> Sam2Config

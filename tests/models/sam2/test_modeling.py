@@ -132,13 +132,11 @@ def test_bad_prompts_raise_clear_errors(ours, embeddings):
         ours(pixel_values=jnp.zeros((1, 3, 64, 64)))
 
 
-def test_real_tiny_preset_matches_transformers(tmp_path, full_forward):
-    """The released Hiera-tiny layout (windows 8/4/14/7, global blocks 5/7/9) at 256 px: padded
-    windows at the 16 x 16 and 8 x 8 stages and query pooling across them."""
-    cfg = for_image_size(preset(Sam2Config, "hiera-tiny"), 256)
+def _matches_transformers(cfg, folder, full_forward, label):
+    """Our forward of a random checkpoint of ``cfg`` (box + point prompts on a 256 px input) against transformers'."""
     reference = transformers_model(cfg, seed=1)
-    reference.save_pretrained(tmp_path)
-    model = Sam2Model.from_pretrained(tmp_path)
+    reference.save_pretrained(folder)
+    model = Sam2Model.from_pretrained(folder)
     rs = np.random.RandomState(5)
     pixel_values = rs.randn(1, 3, 256, 256).astype(np.float32)
     boxes = np.asarray([[[20.0, 30.0, 200.0, 150.0], [100.0, 90.0, 250.0, 240.0]]], np.float32)
@@ -149,8 +147,23 @@ def test_real_tiny_preset_matches_transformers(tmp_path, full_forward):
     got = full_forward(*nnx.split(model), jnp.asarray(pixel_values), jnp.asarray(boxes), jnp.asarray(points))
     for name, have in zip(OUTPUTS, got):
         diff = float(np.abs(np.asarray(have) - getattr(expected, name).numpy()).max())
-        print(f"real tiny preset {name}: max abs diff {diff:.2e}")
+        print(f"{label} {name}: max abs diff {diff:.2e}")
         assert diff <= TOLERANCE, name
+
+
+def test_real_tiny_preset_matches_transformers(tmp_path, full_forward):
+    """The released Hiera-tiny layout (windows 8/4/14/7, global blocks 5/7/9) at 256 px: padded
+    windows at the 16 x 16 and 8 x 8 stages and query pooling across them."""
+    _matches_transformers(for_image_size(preset(Sam2Config, "hiera-tiny"), 256), tmp_path, full_forward,
+                          "real tiny preset")
+
+
+def test_demo_preset_matches_transformers(tmp_path, full_forward):
+    """The shipped demo layout at its own 256 px: a 64 x 64 first stage in 4 x 4 windows, window 6
+    padded on the 16 x 16 stage, a mask grid of 64 x 64."""
+    cfg = preset(Sam2Config, "demo")
+    assert cfg.vision.backbone.image_size == 256
+    _matches_transformers(cfg, tmp_path, full_forward, "demo preset")
 
 
 def test_bfloat16_forward_runs_close_to_float32(checkpoint, ours, full_forward, box_point_inputs):

@@ -63,7 +63,7 @@ def test_dtype_cast_on_load(checkpoint):
     assert dtypes == {jnp.dtype(jnp.bfloat16)}
 
 
-@pytest.mark.parametrize("name", ["tiny", "hiera-tiny", "hiera-small", "hiera-base-plus", "hiera-large"])
+@pytest.mark.parametrize("name", ["tiny", "demo", "hiera-tiny", "hiera-small", "hiera-base-plus", "hiera-large"])
 def test_presets_have_the_transformers_tensor_shapes(name):
     cfg = preset(Sam2Config, name)
     with torch.device("meta"):
@@ -82,6 +82,17 @@ def test_real_presets_shapes():
     large = preset(Sam2Config, "hiera-large").vision.backbone
     assert (large.hidden_size, large.blocks_per_stage, large.window_size_per_stage) == (144, (2, 6, 36, 4), (8, 4, 16, 8))
     assert preset(Sam2Config, "hiera-base-plus").vision.backbone.window_positional_embedding_background_size == (14, 14)
+
+
+def test_demo_preset_is_tiny_at_256_px_and_a_few_megabytes(tmp_path):
+    from affgrasp_jax.models.sam2.config import for_image_size
+
+    cfg = preset(Sam2Config, "demo")
+    assert cfg == for_image_size(preset(Sam2Config, "tiny"), 256)
+    assert cfg.vision.backbone_feature_sizes == ((64, 64), (32, 32), (16, 16))
+    folder = Sam2Model(cfg, rngs=nnx.Rngs(0)).save_pretrained(tmp_path / "demo")
+    assert read_hf_config(folder) == cfg
+    assert (folder / "model.safetensors").stat().st_size < 2_000_000
 
 
 def test_global_attention_at_a_pooling_stage_start_is_rejected():
