@@ -126,19 +126,22 @@ C.register_preset(SamTrainConfig, "tiny")(lambda: SamTrainConfig(
 ))
 
 
-# The shipped demo SAM 2 (``models.sam2`` preset ``demo``, 256 px input for the 112 px images): a base
-# trained fully on whole-object masks, the stand-in for a pretrained SAM 2, then LoRA on the part
-# masks from it (``model=`` the base's export), the paper's stage 3.
+# The shipped demo SAM 2 (``models.sam2`` preset ``demo``: ``tiny``'s layers at a 256 px input for the
+# 112 px images): a base trained fully on whole-object masks, the stand-in for a pretrained SAM 2,
+# then LoRA on the part masks from it (``model=`` the base's export), the paper's stage 3. From
+# random weights the IoU head must learn every mask's IoU (``supervise_all_iou``), or the predictor
+# keeps a poor mask of the three; the parts are ~10 px across, so dice weighs 5.
+_DEMO_LOSS = LossConfig(weight_dice=5.0, supervise_all_iou=True)
 C.register_preset(SamTrainConfig, "demo-base")(lambda: SamTrainConfig(
     model_preset="demo", image_size=256, lora=LoraConfig(rank=0), train_extra="^", masks="object",
-    synth=C.preset(SynthConfig, "demo-stage2"), batch_size=8, steps=4000,
-    optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=100, min_lr_ratio=0.1, weight_decay=0.0),
-    log_every=25, checkpoint_every=250, keep_checkpoints=2, eval_every=1000, eval_batch_size=16,
+    synth=C.preset(SynthConfig, "demo-stage2"), batch_size=8, max_objects=2, steps=4000, loss=_DEMO_LOSS,
+    optim=OptimConfig(learning_rate=2e-3, schedule="cosine", warmup_steps=50, min_lr_ratio=0.1),
+    log_every=25, checkpoint_every=200, keep_checkpoints=2, eval_every=1000, eval_batch_size=16,
 ))
 C.register_preset(SamTrainConfig, "demo-parts")(lambda: SamTrainConfig(
     image_size=256, lora=LoraConfig(rank=8, alpha=16.0, target=lora_target()),
-    synth=C.preset(SynthConfig, "demo-stage2"), batch_size=8, steps=300,
-    optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=20, min_lr_ratio=0.1, weight_decay=0.0),
+    synth=C.preset(SynthConfig, "demo-stage2"), batch_size=8, max_objects=2, steps=300, loss=_DEMO_LOSS,
+    optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=20, min_lr_ratio=0.1),
     log_every=10, checkpoint_every=100, keep_checkpoints=2, eval_batch_size=16,
 ))
 
