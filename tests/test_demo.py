@@ -103,7 +103,8 @@ def test_the_summary_is_the_table_the_report_holds(tiny_demo):
     text = (out / "summary.md").read_text()
     for name in report["ablation"]:
         assert f"| {name} |" in text
-    assert "| paper |" in text and "| affordancenet |" in text
+    for masks in ("predicted", "true"):
+        assert f"| {masks} | paper |" in text and f"| {masks} | affordancenet |" in text
     assert "no gain" in text  # random models: no stage helps, and the summary says so
 
 

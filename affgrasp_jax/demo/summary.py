@@ -71,14 +71,16 @@ def stage_notes(ablation: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
 
 
 def grasp_table(grasp: dict[str, Any]) -> list[str]:
-    """Markdown lines: per candidate order, the success rate and the count of each outcome."""
+    """Markdown lines: per candidate order, on the predicted and on the true masks, the success rate
+    of the chosen grasp and how many scenes failed for each reason."""
     if not grasp:
         return ["No grasps were run (grasp_scenes=0)."]
-    reasons = sorted({reason for order in grasp["orders"].values() for reason in order["outcomes"]})
-    lines = ["| order | success | " + " | ".join(reasons) + " |", "|" + " --- |" * (len(reasons) + 2)]
-    for order, row in grasp["orders"].items():
-        lines.append(f"| {order} | {row['success_rate']:.0%} ({row['successes']}/{grasp['scenes']}) | "
-                     + " | ".join(str(row["outcomes"].get(reason, 0)) for reason in reasons) + " |")
+    reasons = list(next(iter(grasp["orders"].values()))["failures"])
+    lines = ["| masks | order | success | " + " | ".join(reasons) + " |", "|" + " --- |" * (len(reasons) + 3)]
+    for masks, orders in (("predicted", grasp["orders"]), ("true", grasp["true_masks"])):
+        for order, row in orders.items():
+            lines.append(f"| {masks} | {order} | {row['success_rate']:.0%} ({row['successes']}/{grasp['scenes']}) | "
+                         + " | ".join(str(row["failures"][reason]) for reason in reasons) + " |")
     return lines
 
 
@@ -92,7 +94,7 @@ def summary_markdown(report: dict[str, Any], cfg: Any) -> str:
     lines += [f"| {stage} | `{models[stage]}` |" for stage in ("base", "sft", "grpo", "sam_base", "sam")]
     lines += ["", "## Ablation (gIoU / cIoU, RAGNet convention)", ""]
     lines += ablation_table(report["ablation"], cfg.subsets)
-    lines += ["", *stage_notes(report["ablation"]), "", "## Grasp selection on the predicted masks", ""]
+    lines += ["", *stage_notes(report["ablation"]), "", "## Grasp selection: the paper's order against AffordanceNet's", ""]
     lines += grasp_table(report["grasp"])
     lines += ["", "Seconds per stage: " + ", ".join(f"{k} {v:.0f}" for k, v in report["seconds"].items()), ""]
     return "\n".join(lines)
