@@ -13,6 +13,8 @@ from typing import Any
 from affgrasp_jax.config import ConfigError, check_ranges, number, register_preset
 from affgrasp_jax.models.dtypes import normalize_dtype_fields
 
+IM_END, END_OF_TEXT = 151645, 151643  # Qwen2.5's <|im_end|> and <|endoftext|>
+
 
 @dataclasses.dataclass(frozen=True)
 class VisionConfig:
@@ -197,6 +199,9 @@ def to_hf_config(cfg: Qwen2_5_VLConfig) -> dict[str, Any]:
             "rms_norm_eps": t.rms_norm_eps,
             "tie_word_embeddings": cfg.tie_word_embeddings,
             "rope_parameters": {"rope_type": "default", "rope_theta": t.rope_theta, "mrope_section": list(t.mrope_section)},
+            # transformers' defaults are Qwen's ids (151643, 151645): a smaller vocabulary (the synthetic
+            # tokenizer's) has none of them, and its stop ids come from its tokenizer
+            **({} if t.vocab_size > max(IM_END, END_OF_TEXT) else {"bos_token_id": None, "eos_token_id": None}),
         },
         "vision_config": {
             "model_type": "qwen2_5_vl_vision",

@@ -32,14 +32,13 @@ from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
 from affgrasp_jax.config import ConfigError, register_preset
 from affgrasp_jax.parallel.partition import spec_for
 
-from .config import Qwen2_5_VLConfig
+from .config import END_OF_TEXT, IM_END, Qwen2_5_VLConfig
 from .modeling import forward, prepare_inputs
 from .rope import continuation_position_ids
 from .text import KVCache, SharedPrefix
 
 log = logging.getLogger(__name__)
 
-IM_END, END_OF_TEXT = 151645, 151643  # Qwen2.5's <|im_end|> and <|endoftext|>
 
 
 @dataclasses.dataclass(frozen=True)
