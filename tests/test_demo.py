@@ -14,6 +14,7 @@ from affgrasp_jax.cli import main
 from affgrasp_jax.config import SynthConfig
 from affgrasp_jax.demo import DemoConfig, run_demo
 from affgrasp_jax.demo.summary import ABLATION, MODEL_ROWS, stage_notes
+from affgrasp_jax import shipped
 from affgrasp_jax.shipped import SHIPPED_SEGMENT
 from affgrasp_jax.train.grpo import GrpoTrainConfig
 
@@ -120,6 +121,13 @@ def test_stage_notes_say_why_a_stage_did_not_help():
     assert "fewer answers parse" in notes[1]
     assert "parse as often" in notes[2]
     assert notes[-1] == "- The last row is above the better floor (0.250 against 0.200)."
+
+
+def test_a_stage_with_no_folder_is_named_before_any_work(tmp_path, monkeypatch, capsys):
+    monkeypatch.setattr(shipped, "CHECKPOINTS", tmp_path / "none")
+    assert main(["demo", "--quick", "--out", str(tmp_path / "out"), "sft_model=/my/sft"]) == 2
+    assert "the shipped checkpoint qwen-grpo is missing" in capsys.readouterr().err
+    assert not (tmp_path / "out" / "data").exists()
 
 
 def test_cli_flags_and_bad_configs_are_one_line(tmp_path, capsys):

@@ -63,6 +63,7 @@ def run_demo(cfg: DemoConfig, out: str | Path, log: Log = print) -> dict[str, An
         clock = now
         return seconds[stage]
 
+    check_named_or_shipped(cfg)
     data = out / "data"
     synth = generate(cfg.synth, data)
     log(f"[1/5] data: {synth['total']} synthetic samples (seed {cfg.synth.seed}) under {data} ({lap('data'):.0f} s)")
@@ -86,6 +87,16 @@ def run_demo(cfg: DemoConfig, out: str | Path, log: Log = print) -> dict[str, An
 
 # --------------------------------------------------------------------------------------------
 # Models
+
+
+def check_named_or_shipped(cfg: DemoConfig) -> None:
+    """``CheckpointError`` before any work when a stage the run does not retrain has no folder:
+    neither named nor shipped."""
+    needed = {"sft": (cfg.sft_model, "qwen-sft"), "grpo": (cfg.grpo_model, "qwen-grpo"), "sam": (cfg.sam, "sam2")}
+    for stage, (folder, name) in needed.items():
+        if stage not in cfg.retrain:
+            or_shipped(folder, name)
+    or_shipped(cfg.sam_base, "sam2-base")  # the SAM 2 rows before stage 3, and stage 3's start
 
 
 def demo_models(cfg: DemoConfig, out: Path, data: Path, log: Log = print) -> DemoModels:
