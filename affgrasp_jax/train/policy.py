@@ -34,6 +34,7 @@ from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForCondit
 from affgrasp_jax.models.qwen2_5_vl.config import from_hf_config
 from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer, process_images
 from affgrasp_jax.models.qwen2_5_vl.rollout import Rollout, RolloutEngine, SamplerConfig, for_tokenizer
+from affgrasp_jax.rl.parsing import encode_targets, parse_responses
 from affgrasp_jax.rl.rewards import RewardConfig, score
 from affgrasp_jax.segmentation import SegmentConfig
 from affgrasp_jax.train.chat_batches import ChatBatch, chat_batch, image_config, patch_transform
@@ -149,6 +150,23 @@ def update_batch_shardings(batch: dict[str, Any], mesh: Mesh) -> dict[str, Any]:
 # The trainer
 
 
+def answered_box_iou(responses: Sequence[str], targets: Sequence[Sequence[dict[str, Any]]],
+                     cfg: RewardConfig) -> np.ndarray:
+    """Per response, the mean over its true boxes of the best IoU with a box of its answer (0 for an
+    answer without a usable box), coordinates as the rewards read them; ``[B]`` float64."""
+    parsed = parse_responses(responses, schema=cfg.schema, max_items=cfg.max_items, single_object=False)
+    truth = encode_targets(targets, max_items=cfg.max_items)
+    answered, true = parsed.boxes[:, :, None, :], truth.boxes[:, None, :, :]  # [B, K, 1, 4], [B, 1, K, 4]
+    low, high = np.maximum(answered[..., :2], true[..., :2]), np.minimum(answered[..., 2:], true[..., 2:])
+    inter = np.prod(np.clip(high - low, 0, None), axis=-1)
+    area = lambda box: np.prod(np.clip(box[..., 2:] - box[..., :2], 0, None), axis=-1)
+    union = area(answered) + area(true) - inter
+    usable = parsed.coords_ok[:, :, None] & truth.valid[:, None, :] & (union > 0)
+    iou = np.where(usable, inter / np.maximum(union, 1e-12), 0.0)
+    best = iou.max(axis=1)  # [B, K]: each true box's best answered box
+    return (best * truth.valid).sum(-1) / np.maximum(truth.valid.sum(-1), 1)
+
+
 class PolicyTrainer:
     """The policy of one config on one mesh: its trainable split, optimizer, greedy engine and export.
 
@@ -202,7 +220,9 @@ class PolicyTrainer:
         return host.replace(text=text)
 
     def evaluate(self, trainable: Any, subset: Subset) -> dict[str, Any]:
-        """Held-out greedy rewards of the policy ``trainable`` on ``subset`` (its first ``eval_limit``)."""
+        """Held-out greedy rewards of the policy ``trainable`` on ``subset`` (its first ``eval_limit``), and
+        ``box_iou`` (``answered_box_iou``: how close the answered boxes are, which the thresholded
+        accuracy reward only counts past its cut-offs)."""
         cfg = self.cfg
         count = len(subset) if not cfg.eval_limit else min(cfg.eval_limit, len(subset))
         data_cfg = DataConfig(root=str(subset.root), subset=subset.name, image_size=cfg.segment.input_size,
@@ -217,6 +237,7 @@ class PolicyTrainer:
             seen += len(prompts.valid)
             rollout = self.rollout(self.greedy_engine, trainable, prompts, self.base_key)
             rewards = score(rollout.text, prompts.targets, prompts.image_sizes, cfg.rewards)
+            rewards["box_iou"] = answered_box_iou(rollout.text, prompts.targets, cfg.rewards)
             for name, values in rewards.items():
                 totals.setdefault(name, []).append(values[keep])
         scores = {name: float(np.concatenate(v).mean()) for name, v in totals.items()}
@@ -293,8 +314,8 @@ class HeldOutLog:
             self.record.setdefault("during", {})[str(step)] = result
         if jax.process_index() == 0:
             write_record(self.path, self.record)
-        log.info("held-out %s at step %d: accuracy %.4f, answer format %.4f, total %.4f", self.subset.name, step,
-                 result["accuracy"], result["answer_format"], result["total"])
+        log.info("held-out %s at step %d: accuracy %.4f, box IoU %.4f, answer format %.4f, total %.4f",
+                 self.subset.name, step, result["accuracy"], result["box_iou"], result["answer_format"], result["total"])
 
     def start(self, state: dict[str, Any]) -> None:
         """The ``before`` evaluation, unless the record has it."""
