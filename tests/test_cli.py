@@ -75,6 +75,7 @@ def test_every_command_flag_is_a_known_config_flag():
                        "extrinsics", "candidates", "candidates_frame"},  # and the positional image, instruction
         ("plan",): {"model", "topology", "mesh", "search"},
         ("demo",): {"length"},  # --quick / --long pick the preset
+        ("train", "export"): {"step"},
     }
     found = _flags(build_parser())
     assert {path: dests - outside for path, dests in found.items() if dests - outside or path in sets_config} == sets_config

@@ -1,4 +1,5 @@
-"""``affgrasp train sft | grpo | sam``: the three training stages (``train.sft``, ``train.grpo``, ``train.sam``)."""
+"""``affgrasp train sft | grpo | sam``: the three training stages (``train.sft``, ``train.grpo``, ``train.sam``);
+``affgrasp train export``: any checkpoint of their runs as a Hugging Face folder (``train.export``)."""
 
 from __future__ import annotations
 
@@ -33,7 +34,7 @@ GRPO_EXAMPLES = """examples:
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
-    """Registers ``train``, ``train sft``, ``train grpo`` and ``train sam``."""
+    """Registers ``train``, ``train sft``, ``train grpo``, ``train sam`` and ``train export``."""
     from affgrasp_jax.train.grpo import GrpoTrainConfig
     from affgrasp_jax.train.sam import SamTrainConfig
     from affgrasp_jax.train.sft import SftTrainConfig
@@ -56,6 +57,14 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         if on_hosts:
             add_host_args(stage)
         stage.set_defaults(run=run)
+    export = train_commands.add_parser(
+        "export", help="a checkpoint of a run (finished or not) as a Hugging Face folder", formatter_class=FORMATTER,
+        epilog="examples:\n  affgrasp train export runs/sft1 --out runs/sft1/model_4000 --step 4000\n"
+               "  affgrasp train sft --preset demo-stage2 --out runs/sft2 model=runs/sft1/model_4000")
+    export.add_argument("run_dir", type=Path, metavar="RUN", help="the run folder (of train sft, grpo or sam)")
+    export.add_argument("--out", type=Path, required=True, help="the Hugging Face folder to write")
+    export.add_argument("--step", type=int, help="the checkpoint's step (default: the newest)")
+    export.set_defaults(run=run_export)
 
 
 def run_sam(args: argparse.Namespace) -> int:
@@ -118,3 +127,12 @@ def run_grpo(args: argparse.Namespace) -> int:
     from affgrasp_jax.train.grpo import GrpoTrainConfig, train_grpo
 
     return _run_policy(args, GrpoTrainConfig, train_grpo, "metrics, samples, curves.png and checkpoints")
+
+
+def run_export(args: argparse.Namespace) -> int:
+    """``affgrasp train export``."""
+    from affgrasp_jax.train.export import export_checkpoint
+
+    done = export_checkpoint(args.run_dir, args.out, args.step)
+    print(f"exported step {done['step']} of the {done['kind']} run {args.run_dir} to {done['model']}")
+    return 0

@@ -74,6 +74,31 @@ def test_a_run_writes_metrics_evaluations_and_a_model_grpo_starts_from(trainer, 
     assert len(tokenizer) == len(trainer.tokenizer)
 
 
+def test_any_checkpoint_exports_as_the_runs_end_would(trainer, uninterrupted, tmp_path, capsys):
+    from affgrasp_jax.cli import main
+    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration
+
+    run, report = uninterrupted
+    ids = np.asarray([[97, 5, 9, 14]], np.int32)
+    logits = lambda model: np.asarray(model(input_ids=ids).logits)
+    assert main(["train", "export", str(run), "--out", str(tmp_path / "step2"), "--step", "2"]) == 0
+    assert f"exported step 2 of the sft run {run}" in capsys.readouterr().out
+    with Checkpointer(run / "checkpoints", create=False) as ckpt:
+        at_2 = trainer.model_with(ckpt.restore(trainer.initial_state(), step=2)[1]["trainable"])
+    exported = Qwen2_5_VLForConditionalGeneration.from_pretrained(tmp_path / "step2")
+    np.testing.assert_allclose(logits(exported), logits(at_2), atol=1e-6)
+    assert (tmp_path / "step2" / "tokenizer_config.json").is_file()
+    # the newest checkpoint is the run's last step: its export is the run's own model/
+    assert main(["train", "export", str(run), "--out", str(tmp_path / "newest")]) == 0
+    np.testing.assert_allclose(logits(Qwen2_5_VLForConditionalGeneration.from_pretrained(tmp_path / "newest")),
+                               logits(Qwen2_5_VLForConditionalGeneration.from_pretrained(report["model"])), atol=1e-6)
+    capsys.readouterr()
+    for argv, message in [([str(run), "--step", "99"], "no checkpoint of step 99"),
+                          ([str(tmp_path)], "is not a training run folder")]:
+        assert main(["train", "export", *argv, "--out", str(tmp_path / "x")]) == 2
+        assert message in capsys.readouterr().err
+
+
 def test_a_stopped_run_resumes_to_the_same_parameters(trainer, uninterrupted, tmp_path):
     full_dir, _ = uninterrupted
     assert train_sft(trainer.cfg, tmp_path, stop_after=2, trainer=trainer)["stopped"]
