@@ -87,6 +87,20 @@ def _restored(trainer: GrpoTrainer, run_dir: Path):
         return ckpt.restore(trainer.initial_state())[1]["trainable"]
 
 
+def test_train_export_of_the_newest_checkpoint_is_the_runs_model(uninterrupted, tmp_path):
+    from safetensors.numpy import load_file
+
+    from affgrasp_jax.train.export import export_checkpoint
+
+    out, report = uninterrupted
+    done = export_checkpoint(out, tmp_path / "again")
+    assert (done["kind"], done["step"]) == ("grpo", report["step"])
+    exported, model = load_file(tmp_path / "again" / "model.safetensors"), load_file(out / "model" / "model.safetensors")
+    assert exported.keys() == model.keys()
+    for name in model:
+        np.testing.assert_array_equal(exported[name], model[name], err_msg=name)
+
+
 def test_a_stopped_run_resumes_to_the_same_parameters(trainer, uninterrupted, tmp_path):
     full_dir, _ = uninterrupted
     assert train_grpo(trainer.cfg, tmp_path, stop_after=2, trainer=trainer)["stopped"]

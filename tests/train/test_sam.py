@@ -250,6 +250,18 @@ def test_a_corrupt_checkpoint_is_a_clear_error(cfg, trainer, tmp_path):
         train_sam(cfg, tmp_path, trainer=trainer)
 
 
+def test_train_export_of_the_newest_checkpoint_is_the_runs_model(full_run, tmp_path):
+    from affgrasp_jax.train.export import export_checkpoint
+
+    out, report = full_run
+    done = export_checkpoint(out, tmp_path / "again")
+    assert (done["kind"], done["step"]) == ("sam", report["step"])
+    exported, model = load_file(tmp_path / "again" / "model.safetensors"), load_file(out / "model" / "model.safetensors")
+    assert exported.keys() == model.keys()
+    for name in model:
+        np.testing.assert_array_equal(exported[name], model[name], err_msg=name)
+
+
 def test_export_loads_in_transformers_with_the_trained_weights(full_run, cfg):
     out, _ = full_run
     exported = load_file(out / "model" / "model.safetensors")
