@@ -27,6 +27,9 @@ from affgrasp_jax.train.grpo import GrpoTrainConfig, GrpoTrainer, train_grpo
 from affgrasp_jax.train.grpo_step import GrpoStepConfig
 from affgrasp_jax.train.metrics import read_metrics
 
+sys.path.insert(0, str(Path(__file__).parents[1]))
+from exported import assert_export_is_the_runs_model  # noqa: E402
+
 
 # A random policy earns equal rewards in every group (advantages 0, and the KL to the reference is 0
 # at the start): the entropy bonus gives every step a gradient to compare across layouts.
@@ -88,17 +91,8 @@ def _restored(trainer: GrpoTrainer, run_dir: Path):
 
 
 def test_train_export_of_the_newest_checkpoint_is_the_runs_model(uninterrupted, tmp_path):
-    from safetensors.numpy import load_file
-
-    from affgrasp_jax.train.export import export_checkpoint
-
     out, report = uninterrupted
-    done = export_checkpoint(out, tmp_path / "again")
-    assert (done["kind"], done["step"]) == ("grpo", report["step"])
-    exported, model = load_file(tmp_path / "again" / "model.safetensors"), load_file(out / "model" / "model.safetensors")
-    assert exported.keys() == model.keys()
-    for name in model:
-        np.testing.assert_array_equal(exported[name], model[name], err_msg=name)
+    assert_export_is_the_runs_model(out, report, "grpo", tmp_path / "again")
 
 
 def test_a_stopped_run_resumes_to_the_same_parameters(trainer, uninterrupted, tmp_path):

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 import dataclasses
 import json
+import sys
+from pathlib import Path
 
 import chex
 import numpy as np
@@ -25,6 +27,9 @@ from affgrasp_jax.data.synthetic import object_mask_path
 from affgrasp_jax.train.sam import (JitterConfig, SamTrainConfig, SamTrainer, build_model, jitter, prepare_batch,
                                     prompt_targets, run_subsets, train_batches, train_sam)
 from affgrasp_jax.train.sharding import place_batch
+
+sys.path.insert(0, str(Path(__file__).parents[1]))
+from exported import assert_export_is_the_runs_model  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -251,15 +256,8 @@ def test_a_corrupt_checkpoint_is_a_clear_error(cfg, trainer, tmp_path):
 
 
 def test_train_export_of_the_newest_checkpoint_is_the_runs_model(full_run, tmp_path):
-    from affgrasp_jax.train.export import export_checkpoint
-
     out, report = full_run
-    done = export_checkpoint(out, tmp_path / "again")
-    assert (done["kind"], done["step"]) == ("sam", report["step"])
-    exported, model = load_file(tmp_path / "again" / "model.safetensors"), load_file(out / "model" / "model.safetensors")
-    assert exported.keys() == model.keys()
-    for name in model:
-        np.testing.assert_array_equal(exported[name], model[name], err_msg=name)
+    assert_export_is_the_runs_model(out, report, "sam", tmp_path / "again")
 
 
 def test_export_loads_in_transformers_with_the_trained_weights(full_run, cfg):
