@@ -76,12 +76,9 @@ def run_demo(cfg: DemoConfig, out: str | Path, log: Log = print) -> dict[str, An
     log(f"[4/5] grasps: {grasp.get('scenes', 0)} scenes, both candidate orders ({lap('grasp'):.0f} s)")
     report = {"synthetic": synth, "models": dataclasses.asdict(models), "ablation": ablation, "grasp": grasp,
               "seconds": seconds}
-    markdown = summary_markdown(report, cfg)
-    write_json(out / REPORT, report)
-    write_atomic(out / SUMMARY, markdown)
+    write_atomic(out / SUMMARY, summary_markdown(report, cfg))
     log(f"[5/5] summary: {out / SUMMARY} ({lap('summary'):.0f} s)")
-    report["seconds"] = seconds
-    write_json(out / REPORT, report)
+    write_json(out / REPORT, report)  # with the summary's seconds too
     return report
 
 
