@@ -174,7 +174,7 @@ def run_ablation(cfg: DemoConfig, out: Path, data: Path, models: DemoModels) -> 
     from affgrasp_jax.models.sam2.predictor import Sam2Predictor
 
     base_cfg = EvalConfig(data_root=str(data), subsets=cfg.subsets, segment=cfg.segment, limit=cfg.eval_limit,
-                          batch_size=cfg.segment.batch_size, mesh=cfg.mesh)
+                          batch_size=cfg.segment.batch_size, mesh=cfg.mesh, progress=False)  # a line per stage
     responders: dict[Any, QwenResponder] = {}  # one compiled model per architecture
     predictors: dict[Any, Sam2Predictor] = {}
     rows: dict[str, dict[str, Any]] = {}

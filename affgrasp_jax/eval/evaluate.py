@@ -74,6 +74,7 @@ class EvalConfig:
     box of ``train_subsets`` (``mean_box``) or the whole object's box (``object_box``), its mask
     the box ``filled`` or SAM 2's (``floor_mask=sam2``, prompted as ``segment.sam_prompt`` says;
     needs ``sam``). ``grid_cases`` best and worst cases per subset are drawn (0: none).
+    ``progress`` shows a progress bar per subset.
 
     The model's answers are split over ``mesh`` (``data`` x ``fsdp``, weights split over
     ``fsdp``; default: all of this process's local devices on ``data``), each process of a
@@ -93,6 +94,7 @@ class EvalConfig:
     floor_mask: Literal["filled", "sam2"] = "filled"
     train_subsets: tuple[str, ...] = ("synth_train",)
     grid_cases: int = 4
+    progress: bool = True
     mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)
 
     def __post_init__(self) -> None:
@@ -204,7 +206,7 @@ def evaluate_subset(subset: Subset, answer: Answer, cfg: EvalConfig, out: Path, 
 
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("a") as handle, tqdm(total=len(selected), initial=len(done), desc=subset.name, unit="sample",
-                                        dynamic_ncols=True, disable=not hosts.primary) as bar:
+                                        dynamic_ncols=True, disable=not (hosts.primary and cfg.progress)) as bar:
 
         def on_result(loaded: LoadedSample, _mask: Any, scored: IoURecord) -> None:
             instruction, result = asked.pop(loaded.sample.sample_id)
