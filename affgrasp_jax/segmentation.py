@@ -19,7 +19,7 @@ from typing import TYPE_CHECKING, Any, Callable, Literal, Protocol, Sequence
 import numpy as np
 
 from affgrasp_jax.config import ConfigError, preset, register_preset
-from affgrasp_jax.data.prompts import to_image_coords
+from affgrasp_jax.data.prompts import box_fill_predictor, to_image_coords
 from affgrasp_jax.errors import CheckpointError
 from affgrasp_jax.rl.parsing import answer_content, parse_responses, thinking_format_ok
 
@@ -147,6 +147,25 @@ class MaskPredictor(Protocol):
 
     def predict(self, images: Sequence[np.ndarray], boxes: Sequence[np.ndarray] | None,
                 points: Sequence[np.ndarray] | None = None, *, union: bool = False) -> list[Any]: ...
+
+
+class BoxFillPredictor:
+    """A ``MaskPredictor`` with no model: each object's mask is its filled box (``data.prompts.box_fill_predictor``).
+
+    With it a ``Segmenter`` scores the answered boxes alone, as the box floors of ``eval.floors`` are scored.
+    """
+
+    def predict(self, images: Sequence[np.ndarray], boxes: Sequence[np.ndarray] | None,
+                points: Sequence[np.ndarray] | None = None, *, union: bool = False) -> list[Any]:
+        from affgrasp_jax.models.sam2.predictor import Prediction
+
+        if boxes is None:
+            raise ValueError("BoxFillPredictor needs the boxes: prompt with box_point or box")
+        results = []
+        for image, image_boxes in zip(images, boxes):
+            masks = box_fill_predictor(image, np.asarray(image_boxes).reshape(-1, 4), np.zeros((0, 2)))
+            results.append(Prediction(masks, np.ones(len(masks), np.float32), masks.any(axis=0) if union else None))
+        return results
 
 
 def sam_masks(predictor: MaskPredictor, images: Sequence[np.ndarray], boxes: Sequence[np.ndarray],

@@ -12,10 +12,9 @@ import numpy as np
 import pytest
 
 from affgrasp_jax.config import ConfigError, preset, resolve
-from affgrasp_jax.data.prompts import box_fill_predictor
-from affgrasp_jax.segmentation import Segmenter, SegmentConfig, write_result
+from affgrasp_jax.segmentation import BoxFillPredictor, Segmenter, SegmentConfig, write_result
 from affgrasp_jax.models.sam2 import Sam2Model
-from affgrasp_jax.models.sam2.predictor import Prediction, Sam2Predictor
+from affgrasp_jax.models.sam2.predictor import Sam2Predictor
 
 pytest.importorskip("torch")
 pytest.importorskip("transformers")
@@ -69,14 +68,6 @@ class Recording:
         out = self.predictor.predict(images, boxes, points, union=union)
         self.calls.append({"sizes": [i.shape[:2] for i in images], "boxes": boxes, "points": points, "out": out})
         return out
-
-
-class BoxFill:
-    """Each object's mask is its filled box: a predictor whose union is known exactly."""
-
-    def predict(self, images, boxes, points=None, *, union=False):
-        masks = [box_fill_predictor(image, b, p) for image, b, p in zip(images, boxes, points)]
-        return [Prediction(m, np.ones(len(m), np.float32), m.any(axis=0) if union else None) for m in masks]
 
 
 def _answer(items, think="The handle sticks out on the right."):
@@ -150,7 +141,7 @@ def test_sam_prompt_sends_the_box_or_the_point_alone(sam, prompt):
 
 def test_union_of_box_masks_is_exact():
     image = np.zeros((210, 420, 3), np.uint8)
-    result = Segmenter(lambda images, texts: [_answer(TWO_ITEMS)], BoxFill(), SegmentConfig()).segment([image], ["x"])[0]
+    result = Segmenter(lambda images, texts: [_answer(TWO_ITEMS)], BoxFillPredictor(), SegmentConfig()).segment([image], ["x"])[0]
     expected = np.zeros((210, 420), bool)
     for item in TWO_ITEMS:
         x1, y1, x2, y2 = (_to_image(v, s) for v, s in zip(item["bbox"], (420, 210, 420, 210)))
@@ -171,14 +162,14 @@ def test_union_of_box_masks_is_exact():
 )
 def test_malformed_answer_gives_empty_mask_and_reason(response, reason):
     image = np.zeros((50, 70, 3), np.uint8)
-    result = Segmenter(lambda images, texts: [response], BoxFill()).segment([image], ["grasp it"])[0]
+    result = Segmenter(lambda images, texts: [response], BoxFillPredictor()).segment([image], ["grasp it"])[0]
     assert result.failed is not None and reason in result.failed
     assert result.mask.shape == (50, 70) and not result.mask.any() and result.items == []
 
 
 def test_coordinates_outside_the_square_are_clipped_to_the_image():
     answer = _answer([{"bbox": [-50, 10, 1e30, 900], "point": [420, -3], "aff_methods": [], "aff_parts": []}])
-    result = Segmenter(lambda images, texts: [answer], BoxFill()).segment([np.zeros((42, 84, 3), np.uint8)], ["x"])[0]
+    result = Segmenter(lambda images, texts: [answer], BoxFillPredictor()).segment([np.zeros((42, 84, 3), np.uint8)], ["x"])[0]
     assert result.failed is None
     assert result.items[0].box == (0, 1, 84, 42) and result.items[0].point == (42, 0)
     assert result.mask[1:].all() and not result.mask[0].any()
@@ -188,7 +179,7 @@ def test_visionreasoner_schema_and_written_files(tmp_path):
     cfg = resolve(SegmentConfig, "visionreasoner", overrides=["max_new_tokens=64"])
     assert cfg.schema == "visionreasoner" and "bbox_2d" in cfg.prompt("cut the bread")
     answer = _answer([{"bbox_2d": [84, 84, 420, 420], "point_2d": [200, 200]}])
-    result = Segmenter(lambda images, texts: [answer], BoxFill(), cfg).segment([np.zeros((84, 84, 3), np.uint8)], ["c"])[0]
+    result = Segmenter(lambda images, texts: [answer], BoxFillPredictor(), cfg).segment([np.zeros((84, 84, 3), np.uint8)], ["c"])[0]
     assert [list(item.box) for item in result.items] == [[8, 8, 42, 42]] and result.mask.sum() == 35 * 35
     report, mask = write_result(result, tmp_path, instruction="cut the bread")
     saved = json.loads(report.read_text())
@@ -202,10 +193,10 @@ def test_config_and_input_errors():
     with pytest.raises(ConfigError, match="{instruction}"):
         SegmentConfig(prompt_template="no placeholder")
     assert preset(SegmentConfig, "paper") == SegmentConfig()
-    segmenter = Segmenter(lambda images, texts: ["x"] * len(texts), BoxFill())
+    segmenter = Segmenter(lambda images, texts: ["x"] * len(texts), BoxFillPredictor())
     with pytest.raises(ValueError, match="as many instructions"):
         segmenter.segment([np.zeros((4, 4, 3), np.uint8)], [])
     with pytest.raises(ValueError, match="uint8"):
         segmenter.segment([np.zeros((4, 4), np.uint8)], ["a"])
     with pytest.raises(ValueError, match="returned 2 responses for 1"):
-        Segmenter(lambda images, texts: ["a", "b"], BoxFill()).segment([np.zeros((4, 4, 3), np.uint8)], ["a"])
+        Segmenter(lambda images, texts: ["a", "b"], BoxFillPredictor()).segment([np.zeros((4, 4, 3), np.uint8)], ["a"])
