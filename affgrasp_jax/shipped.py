@@ -23,7 +23,8 @@ MODEL_CARD = CHECKPOINTS / "MODEL_CARD.md"
 T = TypeVar("T")
 
 SHIPPED: dict[str, str] = {
-    "qwen-sft": "Qwen2.5-VL (demo preset) after the cold-start SFT on template reasoning",
+    "qwen-stage1": "Qwen2.5-VL (demo preset) after stage 1 of the SFT curriculum (one upright object per scene)",
+    "qwen-sft": "qwen-stage1 after stage 2 of the cold-start SFT (full scenes), on template reasoning",
     "qwen-grpo": "qwen-sft after GRPO with the paper's rewards",
     "sam2-base": "SAM 2 (demo preset) trained on whole-object masks: the stand-in for a pretrained SAM 2",
     "sam2": "sam2-base after LoRA fine-tuning on the affordance part masks (stage 3)",

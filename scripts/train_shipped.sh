@@ -1,7 +1,9 @@
 #!/usr/bin/env bash
-# Trains the checkpoints shipped in affgrasp_jax/checkpoints/ with the project's own commands, then
-# copies their exports there. Every stage is resumable: run the script again after an interruption
-# and each finished stage is skipped, an unfinished one continues from its newest checkpoint.
+# Trains the checkpoints shipped in affgrasp_jax/checkpoints/ with the project's own commands. Each
+# stage's export is copied into the package as soon as the stage ends, and the next stage starts
+# from that copy, so a stage whose checkpoint the package already holds is skipped (delete its
+# folder there to train it again); an interrupted stage continues from its newest checkpoint in
+# RUNS_DIR when the script runs again.
 # Usage: scripts/train_shipped.sh [RUNS_DIR]   (default runs/shipped; about 8 hours on 2 CPU cores)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -10,26 +12,23 @@ affgrasp=${AFFGRASP:-.venv/bin/affgrasp}
 shipped=affgrasp_jax/checkpoints
 mkdir -p "$runs"
 
-stage() {  # stage NAME COMMAND...: runs COMMAND unless NAME's model/ export exists, logging to NAME.log
-  local name=$1; shift
-  if [ -f "$runs/$name/model/config.json" ]; then echo "$name: done"; return; fi
+stage() {  # stage NAME SHIPPED_NAME COMMAND...: runs COMMAND (logged to RUNS_DIR/NAME.log), then ships its export
+  local name=$1 ship=$2; shift 2
+  if [ -f "$shipped/$ship/config.json" ]; then echo "$name: shipped as $shipped/$ship"; return; fi
   echo "$name: $*"
   "$@" --out "$runs/$name" > "$runs/$name.log" 2>&1
+  rm -rf "${shipped:?}/$ship.partial"
+  mkdir -p "$shipped/$ship.partial"
+  cp "$runs/$name/model/"* "$shipped/$ship.partial/"
+  cp "$runs/$name/config.yaml" "$shipped/$ship.partial/training_config.yaml"
+  mv "$shipped/$ship.partial" "$shipped/$ship"  # whole or not at all
 }
 
 # Qwen2.5-VL (demo preset) from random weights: SFT on one upright object, then on full scenes, then GRPO.
-stage sft1 "$affgrasp" train sft --preset demo-stage1
-stage sft2 "$affgrasp" train sft --preset demo-stage2 model="$runs/sft1/model"
-stage grpo "$affgrasp" train grpo --preset demo model="$runs/sft2/model"
+stage sft1 qwen-stage1 "$affgrasp" train sft --preset demo-stage1
+stage sft2 qwen-sft "$affgrasp" train sft --preset demo-stage2 model="$shipped/qwen-stage1"
+stage grpo qwen-grpo "$affgrasp" train grpo --preset demo model="$shipped/qwen-sft"
 # SAM 2 (demo preset): a base on whole-object masks, then LoRA on the part masks from it.
-stage sam_base "$affgrasp" train sam --preset demo-base
-stage sam_parts "$affgrasp" train sam --preset demo-parts model="$runs/sam_base/model"
-
-for pair in qwen-sft:sft2 qwen-grpo:grpo sam2-base:sam_base sam2:sam_parts; do
-  name=${pair%%:*} run=${pair##*:}
-  rm -rf "${shipped:?}/$name"
-  mkdir -p "$shipped/$name"
-  cp "$runs/$run/model/"* "$shipped/$name/"
-  cp "$runs/$run/config.yaml" "$shipped/$name/training_config.yaml"
-done
+stage sam_base sam2-base "$affgrasp" train sam --preset demo-base
+stage sam_parts sam2 "$affgrasp" train sam --preset demo-parts model="$shipped/sam2-base"
 echo "shipped: $(du -sh "$shipped" | cut -f1) in $shipped"

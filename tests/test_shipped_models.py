@@ -1,7 +1,7 @@
 """The shipped checkpoints on scenes of a seed no training used: they must beat the floors.
 
-Skipped, and said so, while the package holds no shipped checkpoints (``scripts/train_shipped.sh``
-makes them).
+Each check is skipped, and says so, while the package lacks a checkpoint it needs
+(``scripts/train_shipped.sh`` makes them).
 """
 
 from __future__ import annotations
@@ -10,6 +10,7 @@ import dataclasses
 
 import pytest
 
+from affgrasp_jax import config as C
 from affgrasp_jax import shipped
 from affgrasp_jax.config import PromptConfig, SynthConfig
 from affgrasp_jax.data.ragnet import open_subset
@@ -20,29 +21,54 @@ from affgrasp_jax.eval.runner import score_subset
 from affgrasp_jax.errors import CheckpointError
 
 SUBSET = "synth_val_seen"
+UNSEEN_SEED = 2  # the shipped models trained on seed 0; the demo scores seed 1
 
 
-def _all_shipped() -> bool:
-    try:
-        for name in shipped.SHIPPED:
+def needs(*names: str) -> pytest.MarkDecorator:
+    """Skips a test while the package lacks any of the shipped checkpoints ``names``."""
+    missing = []
+    for name in names:
+        try:
             shipped.shipped_folder(name)
-    except CheckpointError:
-        return False
-    return True
+        except CheckpointError:
+            missing.append(name)
+    return pytest.mark.skipif(bool(missing), reason=f"the package holds no shipped {', '.join(missing)} yet")
 
 
-pytestmark = pytest.mark.skipif(not _all_shipped(), reason="the package holds no shipped checkpoints yet")
-
-
-@pytest.fixture(scope="module")
-def unseen_root(tmp_path_factory):
-    """Demo-size scenes of seed 2 (the shipped models trained on seed 0; the demo scores seed 1)."""
-    root = tmp_path_factory.mktemp("unseen")
-    generate(dataclasses.replace(SynthConfig(), seed=2, width=112, height=112, train=64, reasoning_train=0,
+def _scenes(root, synth: SynthConfig):
+    generate(dataclasses.replace(synth, seed=UNSEEN_SEED, width=112, height=112, train=64, reasoning_train=0,
                                  val_seen=64, val_novel=0, reasoning_easy=0, reasoning_hard=0), root)
     return root
 
 
+@pytest.fixture(scope="module")
+def unseen_root(tmp_path_factory):
+    """Full demo-size scenes (1-4 objects, any yaw) of the unused seed."""
+    return _scenes(tmp_path_factory.mktemp("unseen"), SynthConfig())
+
+
+@needs("qwen-stage1")
+def test_the_stage_1_model_localises_one_upright_object_better_than_the_mean_box(tmp_path_factory, tmp_path):
+    """Stage 1 of the curriculum on its own task: its boxes, filled as the masks, beat the mean box's."""
+    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration
+    from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer
+    from affgrasp_jax.segmentation import BoxFillPredictor, QwenResponder, Segmenter, local_mesh
+    from affgrasp_jax.train.sharding import MeshConfig
+
+    root = _scenes(tmp_path_factory.mktemp("one_object"), C.preset(SynthConfig, "demo-stage1"))
+    folder = shipped.shipped_folder("qwen-stage1")
+    segment = shipped.SHIPPED_SEGMENT
+    responder = QwenResponder(Qwen2_5_VLForConditionalGeneration.from_pretrained(folder), load_tokenizer(folder),
+                              segment, local_mesh(MeshConfig()))
+    cfg = EvalConfig(data_root=str(root), subsets=(SUBSET,), segment=segment, batch_size=16, progress=False)
+    model = run_eval(cfg, tmp_path / "model", segmenter=Segmenter(responder, BoxFillPredictor(), segment))
+    model = model["subsets"][SUBSET]
+    floor = run_eval(dataclasses.replace(cfg, mode="mean_box"), tmp_path / "mean_box")["subsets"][SUBSET]
+    assert model["parse_failures"] <= 0.05 * model["count"]
+    assert model["giou"] > 2 * floor["giou"], (model, floor)
+
+
+@needs("qwen-grpo", "sam2")
 def test_the_shipped_models_beat_both_floors_and_answer_in_the_format(unseen_root, tmp_path):
     base = shipped.with_shipped_models(EvalConfig(data_root=str(unseen_root), subsets=(SUBSET,),
                                                   batch_size=16))
@@ -53,6 +79,7 @@ def test_the_shipped_models_beat_both_floors_and_answer_in_the_format(unseen_roo
         assert model["giou"] > floor["giou"], (mode, model, floor)
 
 
+@needs("sam2")
 def test_the_shipped_sam2_beats_filling_the_prompt_box(unseen_root):
     from affgrasp_jax.models.sam2 import Sam2Model
     from affgrasp_jax.models.sam2.predictor import Sam2Predictor

@@ -127,7 +127,7 @@ def _demo_sft(stage: str, steps: int, warmup: int) -> SftTrainConfig:
     )
 
 
-C.register_preset(SftTrainConfig, "demo-stage1")(lambda: _demo_sft("demo-stage1", 20000, 200))
+C.register_preset(SftTrainConfig, "demo-stage1")(lambda: _demo_sft("demo-stage1", 12000, 200))
 C.register_preset(SftTrainConfig, "demo-stage2")(lambda: _demo_sft("demo-stage2", 10000, 100))
 
 
