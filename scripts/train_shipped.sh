@@ -4,7 +4,8 @@
 # from that copy, so a stage whose checkpoint the package already holds is skipped (delete its
 # folder there to train it again); an interrupted stage continues from its newest checkpoint in
 # RUNS_DIR when the script runs again.
-# Usage: scripts/train_shipped.sh [RUNS_DIR]   (default runs/shipped; about 8 hours on 2 CPU cores)
+# Usage: scripts/train_shipped.sh [RUNS_DIR]   (default runs/shipped; about 4 hours on 2 CPU cores,
+# each stage's time in affgrasp_jax/checkpoints/MODEL_CARD.md)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 runs=${1:-runs/shipped}

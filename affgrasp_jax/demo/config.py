@@ -26,9 +26,11 @@ class DemoConfig:
     ``synth`` is the demo's own synthetic dataset (its ``seed`` is one the shipped models never
     trained on). ``sft_model``, ``grpo_model``, ``sam_base`` and ``sam`` are the checkpoint folders
     of the ablation's stages; empty means the shipped ones (``affgrasp_jax.shipped``).
-    ``retrain`` names the stages trained afresh in the run, each from the stage before it: ``sft``
-    from random weights (``sft``'s config), ``grpo`` from the SFT model, ``sam`` (LoRA on the part
-    masks) from the SAM 2 base; a stage not retrained still runs ``grpo_check_steps`` GRPO steps
+    ``retrain`` names the stages trained afresh in the run on the demo's own training scenes, each
+    from the stage before it: ``sft`` (``sft``'s config) from ``sft_start``, stage 2 of the SFT
+    curriculum (empty: the shipped ``qwen-stage1``; from random weights a model this small needs
+    hours before its boxes use the image, ``docs/demo.md``), ``grpo`` from the SFT model, ``sam``
+    (LoRA on the part masks) from the SAM 2 base; a stage not retrained still runs ``grpo_check_steps`` GRPO steps
     from the SFT model, to show the trainer at work (0: none). The models answer as ``segment``
     says. ``eval_limit`` > 0 scores only the first samples of each subset. ``grasp_scenes`` scenes
     of ``synth_val_seen`` are grasped in both candidate orders with ``grasp``'s geometry.
@@ -36,6 +38,7 @@ class DemoConfig:
 
     synth: SynthConfig = dataclasses.field(default_factory=lambda: C.preset(SynthConfig, "demo"))
     sft_model: str = ""
+    sft_start: str = ""
     grpo_model: str = ""
     sam_base: str = ""
     sam: str = ""
@@ -55,4 +58,7 @@ class DemoConfig:
 
 C.register_preset(DemoConfig, "quick")(DemoConfig)
 C.register_preset(DemoConfig, "default")(lambda: DemoConfig(retrain=("grpo", "sam")))
-C.register_preset(DemoConfig, "long")(lambda: DemoConfig(retrain=STAGES))
+# SFT on the demo's scenes needs more of them than the evaluation does: 4 096 (about a minute to write)
+C.register_preset(DemoConfig, "long")(lambda: DemoConfig(
+    synth=dataclasses.replace(C.preset(SynthConfig, "demo"), train=4096), retrain=STAGES,
+    sft=dataclasses.replace(C.preset(SftTrainConfig, "demo-stage2"), steps=2000)))

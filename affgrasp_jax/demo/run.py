@@ -93,6 +93,8 @@ def check_named_or_shipped(cfg: DemoConfig) -> None:
     for stage, (folder, name) in needed.items():
         if stage not in cfg.retrain:
             or_shipped(folder, name)
+    if "sft" in cfg.retrain:
+        or_shipped(cfg.sft_start, "qwen-stage1")
     or_shipped(cfg.sam_base, "sam2-base")  # the SAM 2 rows before stage 3, and stage 3's start
 
 
@@ -104,9 +106,11 @@ def demo_models(cfg: DemoConfig, out: Path, data: Path, log: Log = print) -> Dem
 
     runs: dict[str, Any] = {}
     if "sft" in cfg.retrain:
-        runs["sft"] = train_sft(dataclasses.replace(cfg.sft, mesh=cfg.mesh), out / "sft")
+        start = or_shipped(cfg.sft_start, "qwen-stage1")
+        runs["sft"] = train_sft(dataclasses.replace(cfg.sft, model=start, data_root=str(data), mesh=cfg.mesh),
+                                out / "sft")
         sft = str(out / "sft" / "model")
-        log(f"      SFT from random weights: {_held_out(runs['sft'])}")
+        log(f"      SFT from {start}: {_held_out(runs['sft'])}")
     else:
         sft = or_shipped(cfg.sft_model, "qwen-sft")
     base = write_base_model(sft, out / "models" / "base", cfg.seed)
@@ -156,7 +160,11 @@ def _held_out(report: dict[str, Any]) -> str:
     record = report.get("eval") or {}
     if "before" not in record or "after" not in record:
         return "no held-out evaluation"
-    return f"held-out accuracy {record['before']['accuracy']:.3f} -> {record['after']['accuracy']:.3f}"
+    before, after = record["before"], record["after"]
+    phrase = f"held-out accuracy reward {before['accuracy']:.3f} -> {after['accuracy']:.3f}"
+    if before.get("box_iou") is not None and after.get("box_iou") is not None:
+        phrase += f", box IoU {before['box_iou']:.3f} -> {after['box_iou']:.3f}"
+    return phrase
 
 
 # --------------------------------------------------------------------------------------------

@@ -147,7 +147,7 @@ C.register_preset(GrpoTrainConfig, "demo")(lambda: GrpoTrainConfig(
     model_preset="demo", lora=LoraConfig(rank=8, alpha=16.0, target=TEXT_LORA_TARGET),
     synth=C.preset(SynthConfig, "demo-stage2"), segment=SHIPPED_SEGMENT,
     sampler=SamplerConfig(max_new_tokens=128, temperature=0.5, group_size=8, prompt_buckets=(64, 128)),
-    update=GrpoStepConfig(beta=0.04, temperature=0.5), prompts_per_step=16, steps=200,
+    update=GrpoStepConfig(beta=0.04, temperature=0.5), prompts_per_step=16, steps=100,
     optim=OptimConfig(learning_rate=1e-3, schedule="cosine", min_lr_ratio=0.1, weight_decay=0.0),
     log_every=1, checkpoint_every=25, keep_checkpoints=2, sample_every=25, eval_every=25, eval_batch_size=64,
 ))

@@ -128,7 +128,7 @@ def _demo_sft(stage: str, steps: int, warmup: int) -> SftTrainConfig:
 
 
 C.register_preset(SftTrainConfig, "demo-stage1")(lambda: _demo_sft("demo-stage1", 12000, 200))
-C.register_preset(SftTrainConfig, "demo-stage2")(lambda: _demo_sft("demo-stage2", 10000, 100))
+C.register_preset(SftTrainConfig, "demo-stage2")(lambda: _demo_sft("demo-stage2", 6000, 100))
 
 
 def loop_config(cfg: SftTrainConfig, steps: int) -> LoopConfig:
