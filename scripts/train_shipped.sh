@@ -33,9 +33,11 @@ stage() {  # stage NAME SHIPPED_NAME SCENES COMMAND...: runs COMMAND on the scen
   mv "$staged" "$shipped/$ship"
 }
 
-# Qwen2.5-VL (demo preset) from random weights: SFT on one upright object, then on full scenes, then GRPO.
+# Qwen2.5-VL (demo preset) from random weights: SFT on one upright object, then on full scenes, then
+# on full scenes with the reasoning questions pooled in, then GRPO.
 stage sft1 qwen-stage1 demo-stage1 "$affgrasp" train sft --preset demo-stage1
-stage sft2 qwen-sft demo-stage2 "$affgrasp" train sft --preset demo-stage2 model="$shipped/qwen-stage1"
+stage sft2 qwen-stage2 demo-stage2 "$affgrasp" train sft --preset demo-stage2 model="$shipped/qwen-stage1"
+stage sft3 qwen-sft demo-stage2 "$affgrasp" train sft --preset demo-stage3 model="$shipped/qwen-stage2"
 stage grpo qwen-grpo demo-stage2 "$affgrasp" train grpo --preset demo model="$shipped/qwen-sft"
 # SAM 2 (demo preset): a base on whole-object masks, then LoRA on the part masks from it.
 stage sam_base sam2-base demo-stage2 "$affgrasp" train sam --preset demo-base

@@ -124,22 +124,23 @@ def test_stage_notes_say_why_a_stage_did_not_help():
     assert notes[-1] == "- The last row is above the better floor (0.250 against 0.200)."
 
 
-def test_a_retrained_sft_is_stage_2_of_the_curriculum_on_the_demo_scenes(tmp_path):
-    """``retrain`` sft starts from ``sft_start`` (the shipped stage-1 model when empty) and trains on
-    the demo's own scenes; the ablation's SFT row is that run's export."""
-    start = write_synthetic_qwen(tmp_path / "stage1", 1, seed=3)
+def test_a_retrained_sft_is_the_curriculum_s_last_stage_on_the_demo_scenes(tmp_path):
+    """``retrain`` sft starts from ``sft_start`` (the shipped stage-2 model when empty) and trains on
+    the demo's own scenes and reasoning questions; the ablation's SFT row is that run's export."""
+    start = write_synthetic_qwen(tmp_path / "stage2", 1, seed=3)
     sam = str(write_tiny_sam(tmp_path / "sam"))
     cfg = dataclasses.replace(
         C.preset(DemoConfig, "quick"), retrain=("sft",), sft_start=start, grpo_model=start, sam_base=sam, sam=sam,
-        synth=SynthConfig(seed=1, width=112, height=112, train=8, reasoning_train=0, val_seen=2, val_novel=1,
+        synth=SynthConfig(seed=1, width=112, height=112, train=8, reasoning_train=2, val_seen=2, val_novel=1,
                           reasoning_easy=1, reasoning_hard=1),
-        sft=dataclasses.replace(C.preset(SftTrainConfig, "tiny"), steps=3, segment=SHIPPED_SEGMENT),
+        sft=dataclasses.replace(C.preset(SftTrainConfig, "tiny"), steps=3, segment=SHIPPED_SEGMENT,
+                                train_subset=C.preset(SftTrainConfig, "demo-stage3").train_subset),
         segment=dataclasses.replace(SHIPPED_SEGMENT, max_new_tokens=4, batch_size=2),
         grpo_check_steps=0, eval_limit=1, grasp_scenes=0, subsets=("synth_val_seen",))
     lines: list[str] = []
     report = run_demo(cfg, tmp_path / "out", log=lines.append)
     run, sft = report["models"]["runs"]["sft"], report["models"]["sft"]
-    assert run["step"] == 3 and run["train_samples"] == cfg.synth.train  # the demo's scenes
+    assert run["step"] == 3 and run["train_samples"] == cfg.synth.train + cfg.synth.reasoning_train  # the demo's
     assert sft == str(tmp_path / "out" / "sft" / "model")
     # the start's one-layer architecture, not the SFT preset's random model
     assert json.loads((Path(sft) / "config.json").read_text()) == json.loads((Path(start) / "config.json").read_text())

@@ -18,7 +18,7 @@ from affgrasp_jax.config import PromptConfig, SynthConfig
 from affgrasp_jax.data.ragnet import open_subset
 from affgrasp_jax.data.synthetic import generate
 from affgrasp_jax.demo import DemoConfig
-from affgrasp_jax.demo.summary import MODEL_ROWS, mean_giou
+from affgrasp_jax.demo.summary import MODEL_ROWS, mean_giou, parse_rate
 from affgrasp_jax.eval.evaluate import EvalConfig, run_eval
 from affgrasp_jax.eval.quickstart import box_baseline
 from affgrasp_jax.eval.runner import score_subset
@@ -114,8 +114,7 @@ def test_the_quick_demo_runs_end_to_end_on_the_shipped_models(tmp_path, capsys):
     ablation = report["ablation"]
     base = mean_giou(ablation[MODEL_ROWS[0]])
     for row in MODEL_ROWS[1:]:
-        seen = ablation[row][SUBSET]  # the reasoning subsets' questions were not in the SFT data
-        assert seen["parse_failures"] <= 0.05 * seen["count"], (row, seen)
+        assert parse_rate(ablation[row]) >= 0.95, (row, ablation[row])  # every subset, the reasoning ones too
         assert mean_giou(ablation[row]) > base, (row, ablation[row])
     assert report["grasp"]["scenes"] == 2
     printed = capsys.readouterr().out

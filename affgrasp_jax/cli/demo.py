@@ -10,8 +10,8 @@ from affgrasp_jax.cli.common import FORMATTER, add_config_args, resolve
 
 EXAMPLES = """examples:
   affgrasp demo --quick                 # the shipped models, a few GRPO steps: under 2 minutes on 2 cores
-  affgrasp demo                         # GRPO and the SAM 2 LoRA retrained from the shipped models
-  affgrasp demo --long                  # SFT's stage 2 retrained from the shipped stage-1 model too
+  affgrasp demo                         # GRPO and the SAM 2 part stage retrained from the shipped models
+  affgrasp demo --long                  # SFT's last stage retrained from the shipped stage-2 model too
   affgrasp demo --quick --out /tmp/demo grasp_scenes=4 eval_limit=8"""
 
 
@@ -25,7 +25,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     length.add_argument("--quick", action="store_const", const="quick", dest="length",
                         help="the shipped models only, plus a few GRPO steps (the quick preset)")
     length.add_argument("--long", action="store_const", const="long", dest="length",
-                        help="retrain every stage, SFT's stage 2 from the shipped stage-1 model too (the long preset)")
+                        help="retrain every stage, SFT's last stage from the shipped stage-2 model too (the long preset)")
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default: %(default)s)")
     add_config_args(demo, DemoConfig)
     demo.set_defaults(run=run)

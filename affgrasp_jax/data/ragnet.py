@@ -249,6 +249,40 @@ def open_subset(root: str | Path, name: str, strict: bool = False, keep_empty: b
     return Subset(root, spec, _with_unique_ids(root, samples), skips, strict, keep_empty)
 
 
+POOL_SEPARATOR = "+"
+
+
+def open_subsets(root: str | Path, names: str, strict: bool = False, keep_empty: bool = False) -> Subset:
+    """Subset ``names`` as ``open_subset`` opens it, or several joined by ``+`` pooled into one.
+
+    ``synth_train+synth_reasoning_train`` holds the samples of both, in that order, under that
+    name; their skips count together. A sample whose id another pooled subset already took (the
+    same mask asked about twice) gets a ``__N`` suffix, as within one subset.
+    """
+    parts = names.split(POOL_SEPARATOR)
+    if len(parts) == 1:
+        return open_subset(root, names, strict, keep_empty)
+    if not all(parts) or len(set(parts)) != len(parts):
+        raise DataError(f"subsets {names!r}: name each subset once, joined by {POOL_SEPARATOR!r}")
+    opened = [open_subset(root, name, strict, keep_empty) for name in parts]
+    skips = SkipCounter(names)
+    for subset in opened:
+        for reason, count in subset.skips.counts.items():
+            skips.counts[reason] = skips.counts.get(reason, 0) + count
+        skips.examples.extend(subset.skips.examples[:skips.max_examples - len(skips.examples)])
+    taken: set[str] = set()
+    samples = []
+    for sample in (sample for subset in opened for sample in subset.samples):
+        sample_id, n = sample.sample_id, 0
+        while sample_id in taken:
+            n += 1
+            sample_id = f"{sample.sample_id}__{n}"
+        taken.add(sample_id)
+        samples.append(dataclasses.replace(sample, sample_id=sample_id))
+    spec = dataclasses.replace(opened[0].spec, name=names)
+    return Subset(opened[0].root, spec, samples, skips, strict, keep_empty)
+
+
 def _report(skips: SkipCounter, item: AffordanceSample | str, skip: _Skip, strict: bool) -> None:
     if strict:
         raise DataError(f"{skips.subset}: {skip.detail} ({skip.reason})")

@@ -27,10 +27,11 @@ class DemoConfig:
     trained on). ``sft_model``, ``grpo_model``, ``sam_base`` and ``sam`` are the checkpoint folders
     of the ablation's stages; empty means the shipped ones (``affgrasp_jax.shipped``).
     ``retrain`` names the stages trained afresh in the run on the demo's own training scenes, each
-    from the stage before it: ``sft`` (``sft``'s config) from ``sft_start``, stage 2 of the SFT
-    curriculum (empty: the shipped ``qwen-stage1``; from random weights a model this small needs
-    hours before its boxes use the image, ``docs/demo.md``), ``grpo`` from the SFT model, ``sam``
-    (LoRA on the part masks) from the SAM 2 base; a stage not retrained still runs
+    from the stage before it: ``sft`` (``sft``'s config) from ``sft_start``, the last stage of the
+    SFT curriculum, the scenes' instructions and reasoning questions pooled (empty: the shipped
+    ``qwen-stage2``; from random weights a model this small needs hours before its boxes use the
+    image, ``docs/demo.md``), ``grpo`` from the SFT model, ``sam``
+    (on the part masks) from the SAM 2 base; a stage not retrained still runs
     ``grpo_check_steps`` GRPO steps from the SFT model, to show the trainer at work (0: none). The
     models answer as ``segment`` says. ``eval_limit`` > 0 scores only the first samples of each
     subset. ``grasp_scenes`` scenes of ``synth_val_seen`` are grasped in both candidate orders with
@@ -44,10 +45,10 @@ class DemoConfig:
     sam_base: str = ""
     sam: str = ""
     retrain: tuple[Stage, ...] = ()
-    sft: SftTrainConfig = dataclasses.field(default_factory=lambda: dataclasses.replace(
-        C.preset(SftTrainConfig, "demo-stage2"), steps=2000))  # from stage 1: a third of the shipped run
+    sft: SftTrainConfig = dataclasses.field(default_factory=lambda: C.preset(SftTrainConfig, "demo-stage3"))
     grpo: GrpoTrainConfig = dataclasses.field(default_factory=lambda: C.preset(GrpoTrainConfig, "demo"))
-    sam_train: SamTrainConfig = dataclasses.field(default_factory=lambda: C.preset(SamTrainConfig, "demo-parts"))
+    sam_train: SamTrainConfig = dataclasses.field(default_factory=lambda: dataclasses.replace(
+        C.preset(SamTrainConfig, "demo-parts"), steps=300, eval_every=0))  # a tenth of the shipped run
     grpo_check_steps: int = C.number(4, ge=0)
     segment: SegmentConfig = SHIPPED_SEGMENT
     eval_limit: int = C.number(0, ge=0)
@@ -60,6 +61,7 @@ class DemoConfig:
 
 C.register_preset(DemoConfig, "quick")(DemoConfig)
 C.register_preset(DemoConfig, "default")(lambda: DemoConfig(retrain=("grpo", "sam")))
-# SFT on the demo's scenes needs more of them than the evaluation does: 4 096 (about a minute to write)
+# SFT on the demo's scenes needs more of them than the evaluation does: 4 096 and 512 reasoning
+# questions (about a minute to write)
 C.register_preset(DemoConfig, "long")(lambda: DemoConfig(
-    synth=dataclasses.replace(C.preset(SynthConfig, "demo"), train=4096), retrain=STAGES))
+    synth=dataclasses.replace(C.preset(SynthConfig, "demo"), train=4096, reasoning_train=512), retrain=STAGES))

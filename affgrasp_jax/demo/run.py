@@ -94,7 +94,7 @@ def check_named_or_shipped(cfg: DemoConfig) -> None:
         if stage not in cfg.retrain:
             or_shipped(folder, name)
     if "sft" in cfg.retrain:
-        or_shipped(cfg.sft_start, "qwen-stage1")
+        or_shipped(cfg.sft_start, "qwen-stage2")
     or_shipped(cfg.sam_base, "sam2-base")  # the SAM 2 rows before stage 3, and stage 3's start
 
 
@@ -106,7 +106,7 @@ def demo_models(cfg: DemoConfig, out: Path, data: Path, log: Log = print) -> Dem
 
     runs: dict[str, Any] = {}
     if "sft" in cfg.retrain:
-        start = or_shipped(cfg.sft_start, "qwen-stage1")
+        start = or_shipped(cfg.sft_start, "qwen-stage2")
         runs["sft"] = train_sft(dataclasses.replace(cfg.sft, model=start, data_root=str(data), mesh=cfg.mesh),
                                 out / "sft")
         sft = str(out / "sft" / "model")
@@ -134,7 +134,7 @@ def demo_models(cfg: DemoConfig, out: Path, data: Path, log: Log = print) -> Dem
                                 out / "sam")
         sam = str(out / "sam" / "model")
         before, after = runs["sam"]["eval"]["before"], runs["sam"]["eval"]["after"]
-        log(f"      SAM 2 LoRA on the part masks: held-out gIoU {before['gIoU']:.3f} -> {after['gIoU']:.3f}")
+        log(f"      SAM 2 on the part masks: held-out gIoU {before['gIoU']:.3f} -> {after['gIoU']:.3f}")
     else:
         sam = or_shipped(cfg.sam, "sam2")
     return DemoModels(base=base, sft=sft, grpo=grpo, sam_base=sam_base, sam=sam, runs=runs)

@@ -39,7 +39,7 @@ from jax.sharding import Mesh
 
 from affgrasp_jax import config as C
 from affgrasp_jax.config import SynthConfig
-from affgrasp_jax.data.ragnet import open_subset
+from affgrasp_jax.data.ragnet import open_subset, open_subsets
 from affgrasp_jax.models.lora import LoraConfig
 from affgrasp_jax.models.qwen2_5_vl import TEXT_LORA_TARGET
 from affgrasp_jax.models.qwen2_5_vl.rollout import Rollout, RolloutEngine, SamplerConfig, for_tokenizer
@@ -89,10 +89,11 @@ class GrpoTrainConfig:
     schema) and, with its ``max_new_tokens``, how the held-out greedy answers are drawn;
     ``sampler`` draws the training groups (``group_size`` is G; its stop and pad ids are the
     tokenizer's). ``prompts_per_step`` prompts x G completions make one step's batch.
-    ``eval_limit`` > 0 evaluates only the first samples of ``eval_subset`` (empty: no held-out
-    evaluation); ``sample_every`` steps
-    a few records go to ``samples.jsonl`` (0: never). ``peak_flops`` is the devices' FLOP/s for
-    the MFU figure (0: a matmul of the compute dtype is timed at the start). ``tensorboard`` also writes the metrics as
+    ``train_subset`` is one subset or several joined by ``+``, pooled
+    (``synth_train+synth_reasoning_train``). ``eval_limit`` > 0 evaluates only the first samples
+    of ``eval_subset`` (empty: no held-out evaluation); ``sample_every`` steps a few records go to
+    ``samples.jsonl`` (0: never). ``peak_flops`` is the devices' FLOP/s for the MFU figure (0: a
+    matmul of the compute dtype is timed at the start). ``tensorboard`` also writes the metrics as
     TensorBoard event files (``tensorboard/``, needs tensorboardX). ``export``: ``merged`` writes
     ``model/`` (a Hugging Face folder, adapters merged, with the tokenizer), ``adapters`` writes
     ``adapters/`` (the adapters alone, a PEFT folder), ``both`` both.
@@ -142,10 +143,11 @@ C.register_preset(GrpoTrainConfig, "tiny")(lambda: GrpoTrainConfig(
     log_every=1, checkpoint_every=4, keep_checkpoints=2, sample_every=4, eval_limit=4, eval_batch_size=4,
 ))
 # GRPO of the shipped demo model (``model=`` its SFT export): LoRA r8 on the text model, 16 prompts x G = 8
-# at temperature 0.5, the paper's rewards; the rate is the tiny model's, not the paper's 1e-6.
+# at temperature 0.5 (instructions and reasoning questions pooled, as in SFT's last stage), the
+# paper's rewards; the rate is the tiny model's, not the paper's 1e-6.
 C.register_preset(GrpoTrainConfig, "demo")(lambda: GrpoTrainConfig(
     model_preset="demo", lora=LoraConfig(rank=8, alpha=16.0, target=TEXT_LORA_TARGET),
-    synth=C.preset(SynthConfig, "demo-stage2"), segment=SHIPPED_SEGMENT,
+    synth=C.preset(SynthConfig, "demo-stage2"), train_subset="synth_train+synth_reasoning_train", segment=SHIPPED_SEGMENT,
     sampler=SamplerConfig(max_new_tokens=128, temperature=0.5, group_size=8, prompt_buckets=(64, 128)),
     update=GrpoStepConfig(beta=0.04, temperature=0.5), prompts_per_step=16, steps=100,
     optim=OptimConfig(learning_rate=1e-3, schedule="cosine", min_lr_ratio=0.1, weight_decay=0.0),
@@ -300,7 +302,7 @@ def train_grpo(cfg: GrpoTrainConfig, out: str | Path, *, stop_after: int | None 
     out = Path(out)
     started = time.perf_counter()
     resuming, root = open_run(cfg, out)
-    train_subset = open_subset(root, cfg.train_subset)
+    train_subset = open_subsets(root, cfg.train_subset)
     trainer = GrpoTrainer(cfg) if trainer is None else trainer
     log_start("GRPO", trainer)
     held_out = HeldOutLog(trainer, open_subset(root, cfg.eval_subset), out, resuming) if cfg.eval_subset else None

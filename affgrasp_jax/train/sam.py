@@ -42,7 +42,7 @@ from affgrasp_jax import config as C
 from affgrasp_jax.config import DataConfig, SynthConfig
 from affgrasp_jax.data.pipeline import make_dataset
 from affgrasp_jax.data.prompts import prompt_arrays, prompts_from_mask
-from affgrasp_jax.data.ragnet import Subset, open_subset
+from affgrasp_jax.data.ragnet import Subset, open_subset, open_subsets
 from affgrasp_jax.data.sample import LoadedSample
 from affgrasp_jax.eval.floors import with_object_masks
 from affgrasp_jax.eval.runner import score_subset
@@ -81,9 +81,10 @@ class SamTrainConfig:
     ``lora.rank=0`` with ``train_extra='^'`` trains every parameter (a full training, e.g. of a
     base model to adapt later). ``mesh`` splits the batch over ``data`` x ``fsdp`` (``batch_size``
     must divide by it) and shards the trained state over ``fsdp``; it may change on resume.
-    ``masks`` is what the prompts ask for and the model learns: the affordance ``part`` (the
-    labels), or the whole ``object`` (the synthetic data's object masks: a generic segmenter, the
-    stand-in for a pretrained SAM 2 to fine-tune on parts later), in training and held-out alike.
+    ``train_subset`` is one subset or several joined by ``+``, pooled. ``masks`` is what the
+    prompts ask for and the model learns: the affordance ``part`` (the labels), or the whole
+    ``object`` (the synthetic data's object masks: a generic segmenter, the stand-in for a
+    pretrained SAM 2 to fine-tune on parts later), in training and held-out alike.
     ``eval_every`` adds held-out evaluations during the run (0: before and after only);
     ``max_nonfinite`` non-finite steps in a row stop it (``train.loop``).
     """
@@ -128,9 +129,11 @@ C.register_preset(SamTrainConfig, "tiny")(lambda: SamTrainConfig(
 
 # The shipped demo SAM 2 (``models.sam2`` preset ``demo``: ``tiny``'s layers at a 256 px input for the
 # 112 px images): a base trained fully on whole-object masks, the stand-in for a pretrained SAM 2,
-# then LoRA on the part masks from it (``model=`` the base's export), the paper's stage 3. From
-# random weights the IoU head must learn every mask's IoU (``supervise_all_iou``), or the predictor
-# keeps a poor mask of the three; the parts are ~10 px across, so dice weighs 5.
+# then the part masks from it (``model=`` the base's export), the paper's stage 3. That stage trains
+# every parameter, not LoRA: a rank-8 LoRA gained little in 300 steps, a base this small has no
+# part masks in it to adapt (``docs/demo.md``). From random weights the IoU head must learn every
+# mask's IoU (``supervise_all_iou``), or the predictor keeps a poor mask of the three; the parts
+# are ~10 px across, so dice weighs 5.
 _DEMO_LOSS = LossConfig(weight_dice=5.0, supervise_all_iou=True)
 C.register_preset(SamTrainConfig, "demo-base")(lambda: SamTrainConfig(
     model_preset="demo", image_size=256, lora=LoraConfig(rank=0), train_extra="^", masks="object",
@@ -139,10 +142,10 @@ C.register_preset(SamTrainConfig, "demo-base")(lambda: SamTrainConfig(
     log_every=25, checkpoint_every=200, keep_checkpoints=2, eval_every=1000, eval_batch_size=16,
 ))
 C.register_preset(SamTrainConfig, "demo-parts")(lambda: SamTrainConfig(
-    image_size=256, lora=LoraConfig(rank=8, alpha=16.0, target=lora_target()),
-    synth=C.preset(SynthConfig, "demo-stage2"), batch_size=8, max_objects=2, steps=300, loss=_DEMO_LOSS,
-    optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=20, min_lr_ratio=0.1),
-    log_every=10, checkpoint_every=100, keep_checkpoints=2, eval_batch_size=16,
+    image_size=256, lora=LoraConfig(rank=0), train_extra="^",
+    synth=C.preset(SynthConfig, "demo-stage2"), batch_size=8, max_objects=2, steps=3000, loss=_DEMO_LOSS,
+    optim=OptimConfig(learning_rate=1e-3, schedule="cosine", warmup_steps=50, min_lr_ratio=0.1),
+    log_every=10, checkpoint_every=100, keep_checkpoints=2, eval_every=500, eval_batch_size=16,
 ))
 
 
@@ -334,7 +337,7 @@ def train_batches(cfg: SamTrainConfig, subset: Subset, processor: Sam2Processor)
 
 def run_subsets(cfg: SamTrainConfig, root: str | Path) -> tuple[Subset, Subset]:
     """The training and held-out subsets of a run under ``root``, labelled by ``cfg.masks``."""
-    subsets = open_subset(root, cfg.train_subset), open_subset(root, cfg.eval_subset)
+    subsets = open_subsets(root, cfg.train_subset), open_subset(root, cfg.eval_subset)
     return tuple(map(with_object_masks, subsets)) if cfg.masks == "object" else subsets
 
 

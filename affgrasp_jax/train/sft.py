@@ -5,7 +5,8 @@ the reasoning and answer come from a CoT file of ``affgrasp data cot`` (JSONL, o
 sample: ``sample_id``, ``think``, ``answer`` in the ``paper`` schema with its coordinates in a
 ``frame`` square, rescaled here to the run's ``segment.input_size``), or, with no file, from
 ``sft_step.sft_target``'s short template written from the sample's labels and true answer. Only
-the samples of ``train_subset`` that have a record train.
+the samples of ``train_subset`` (one subset, or several joined by ``+``, pooled) that have a
+record train.
 
 One step: a batch of prompts (the image and the instruction in the chat template, the same
 ``train.chat_batches`` preprocessing as GRPO, evaluation and prediction) and their targets ->
@@ -34,7 +35,7 @@ from jax.sharding import Mesh
 
 from affgrasp_jax import config as C
 from affgrasp_jax.config import SynthConfig
-from affgrasp_jax.data.ragnet import open_subset
+from affgrasp_jax.data.ragnet import open_subset, open_subsets
 from affgrasp_jax.errors import InputError
 from affgrasp_jax.models.lora import LoraConfig
 from affgrasp_jax.rl.rewards import RewardConfig
@@ -129,6 +130,12 @@ def _demo_sft(stage: str, steps: int, warmup: int) -> SftTrainConfig:
 
 C.register_preset(SftTrainConfig, "demo-stage1")(lambda: _demo_sft("demo-stage1", 12000, 200))
 C.register_preset(SftTrainConfig, "demo-stage2")(lambda: _demo_sft("demo-stage2", 6000, 100))
+# Stage 3: the full scenes' instructions pooled with the reasoning questions (a tenth of the pool),
+# from stage 2's export, at a lower rate: what is new is the question's words, not the image.
+C.register_preset(SftTrainConfig, "demo-stage3")(lambda: dataclasses.replace(
+    _demo_sft("demo-stage2", 1500, 50), train_subset="synth_train+synth_reasoning_train",
+    optim=OptimConfig(learning_rate=5e-4, schedule="cosine", warmup_steps=50, min_lr_ratio=0.1, weight_decay=0.0),
+    eval_every=500))
 
 
 def loop_config(cfg: SftTrainConfig, steps: int) -> LoopConfig:
@@ -254,7 +261,7 @@ def train_sft(cfg: SftTrainConfig, out: str | Path, *, stop_after: int | None = 
     out = Path(out)
     started = time.perf_counter()
     resuming, root = open_run(cfg, out)
-    train_subset = open_subset(root, cfg.train_subset)
+    train_subset = open_subsets(root, cfg.train_subset)
     targets = cot_targets(cfg.cot, cfg.segment.input_size) if cfg.cot else None
     if targets is not None:
         train_subset = train_subset.with_samples([s for s in train_subset.samples if s.sample_id in targets])

@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 import pytest
 
-from affgrasp_jax.data.ragnet import SUBSETS, open_subset, subset_names
+from affgrasp_jax.data.ragnet import SUBSETS, open_subset, open_subsets, subset_names
 from affgrasp_jax.data.sample import DataError
 
 H, W = 12, 16
@@ -423,6 +423,26 @@ def test_sample_ids_are_unique_and_filename_safe(tmp_path):
     ]
     assert all(os.sep not in i and " " not in i for i in ids)
     assert ids == [s.sample_id for s in open_subset(tmp_path, "openx_train").samples]  # stable
+
+
+def test_subsets_joined_by_plus_are_pooled(tmp_path):
+    for name in ("a", "b", "c"):
+        make_pair(tmp_path, name)
+    write_pickle(tmp_path, "openx_train.pkl", [entry("a"), entry("b"), {"frame_path": "img/a.jpg"}])
+    write_pickle(tmp_path, "graspnet_train.pkl", [entry("b", question="where?"), entry("c"), entry("gone")])
+    pooled = open_subsets(tmp_path, "openx_train+graspnet_train")
+    assert pooled.name == "openx_train+graspnet_train"
+    # the second subset's "b" asks about the same mask: its id takes a suffix, both are kept
+    assert [s.sample_id for s in pooled.samples] == ["mask__a", "mask__b", "mask__b__1", "mask__c"]
+    assert pooled.samples[2].question == "where?"
+    assert pooled.skips.counts == {"bad entry": 1, "missing file": 1}
+    assert [loaded.sample.sample_id for loaded in pooled.iter_loaded()] == ["mask__a", "mask__b", "mask__b__1", "mask__c"]
+    assert [s.sample_id for s in open_subsets(tmp_path, "openx_train").samples] == ["mask__a", "mask__b"]
+    for names in ("openx_train+", "openx_train+openx_train"):
+        with pytest.raises(DataError, match="name each subset once"):
+            open_subsets(tmp_path, names)
+    with pytest.raises(DataError, match="unknown subset 'nope'"):
+        open_subsets(tmp_path, "openx_train+nope")
 
 
 # --------------------------------------------------------------------------------------------

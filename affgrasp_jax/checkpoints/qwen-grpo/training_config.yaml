@@ -21,7 +21,7 @@ synth:
   max_yaw_degrees: 180.0
   novel_classes: [scoop, screwdriver]
   jpeg_quality: 95
-train_subset: synth_train
+train_subset: synth_train+synth_reasoning_train
 eval_subset: synth_val_seen
 eval_limit: 0
 eval_batch_size: 64

@@ -1,4 +1,4 @@
-model: affgrasp_jax/checkpoints/qwen-stage1
+model: affgrasp_jax/checkpoints/qwen-stage2
 tokenizer: ''
 model_preset: demo
 dtype: null
@@ -21,7 +21,7 @@ synth:
   max_yaw_degrees: 180.0
   novel_classes: [scoop, screwdriver]
   jpeg_quality: 95
-train_subset: synth_train
+train_subset: synth_train+synth_reasoning_train
 cot: ''
 eval_subset: synth_val_seen
 eval_limit: 0
@@ -36,16 +36,16 @@ rewards: {schema: paper, single_object: true, answer_format: schema, max_items: 
 batch_size: 32
 micro_batches: 1
 epochs: 1.0
-steps: 6000
+steps: 1500
 max_target_tokens: 128
 prompt_buckets: [64, 128]
-optim: {learning_rate: 0.001, schedule: cosine, warmup_steps: 100, min_lr_ratio: 0.1,
+optim: {learning_rate: 0.0005, schedule: cosine, warmup_steps: 50, min_lr_ratio: 0.1,
   b1: 0.9, b2: 0.999, eps: 1.0e-08, weight_decay: 0.0, grad_clip: 1.0, no_decay: ''}
 seed: 0
 log_every: 25
 checkpoint_every: 250
 keep_checkpoints: 2
-eval_every: 1000
+eval_every: 500
 max_nonfinite: 5
 tensorboard: false
 export: merged
