@@ -84,9 +84,6 @@ def test_the_shipped_models_beat_both_floors_and_answer_in_the_format(unseen_roo
 
 
 @needs("sam2")
-@pytest.mark.xfail(strict=True, reason="measured on 128 held-out scenes of the training seed: the shipped sam2 "
-                   "scores 0.44 gIoU on the part masks from the true box + point, filling the box 0.58 "
-                   "(MODEL_CARD.md): at this size it adds nothing to a true box")
 def test_the_shipped_sam2_beats_filling_the_prompt_box(unseen_root):
     from affgrasp_jax.models.sam2 import Sam2Model
     from affgrasp_jax.models.sam2.predictor import Sam2Predictor
