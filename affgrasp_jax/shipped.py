@@ -25,7 +25,8 @@ T = TypeVar("T")
 SHIPPED: dict[str, str] = {
     "qwen-stage1": "Qwen2.5-VL (demo preset) after stage 1 of the SFT curriculum (one upright object per scene)",
     "qwen-stage2": "qwen-stage1 after stage 2 of the SFT curriculum (full scenes)",
-    "qwen-sft": "qwen-stage2 after stage 3 of the cold-start SFT (full scenes and reasoning questions), on template reasoning",
+    "qwen-sft": "qwen-stage2 after stage 3 of the cold-start SFT (full scenes and reasoning questions), "
+                "on template reasoning",
     "qwen-grpo": "qwen-sft after GRPO with the paper's rewards",
     "sam2-base": "SAM 2 (demo preset) trained on whole-object masks: the stand-in for a pretrained SAM 2",
     "sam2": "sam2-base after fine-tuning on the affordance part masks (stage 3)",

@@ -135,6 +135,14 @@ class SkipCounter:
                 self.examples.append((item, reason))
         LOGGER.warning("%s: skipped (%s): %s", self.subset, reason, detail)
 
+    def merge(self, other: "SkipCounter") -> None:
+        """Adds ``other``'s counts and, up to ``max_examples``, its examples to this counter's."""
+        with self._lock:
+            for reason, count in other.counts.items():
+                self.counts[reason] = self.counts.get(reason, 0) + count
+            self.examples.extend(other.examples[:self.max_examples - len(self.examples)])
+            self._seen |= other._seen
+
     @property
     def total(self) -> int:
         """Number of skipped samples over all reasons."""
@@ -267,18 +275,10 @@ def open_subsets(root: str | Path, names: str, strict: bool = False, keep_empty:
     opened = [open_subset(root, name, strict, keep_empty) for name in parts]
     skips = SkipCounter(names)
     for subset in opened:
-        for reason, count in subset.skips.counts.items():
-            skips.counts[reason] = skips.counts.get(reason, 0) + count
-        skips.examples.extend(subset.skips.examples[:skips.max_examples - len(skips.examples)])
+        skips.merge(subset.skips)
     taken: set[str] = set()
-    samples = []
-    for sample in (sample for subset in opened for sample in subset.samples):
-        sample_id, n = sample.sample_id, 0
-        while sample_id in taken:
-            n += 1
-            sample_id = f"{sample.sample_id}__{n}"
-        taken.add(sample_id)
-        samples.append(dataclasses.replace(sample, sample_id=sample_id))
+    samples = [dataclasses.replace(sample, sample_id=_untaken(sample.sample_id, taken))
+               for subset in opened for sample in subset.samples]
     spec = dataclasses.replace(opened[0].spec, name=names)
     return Subset(opened[0].root, spec, samples, skips, strict, keep_empty)
 
@@ -478,13 +478,18 @@ def _with_unique_ids(root: Path, samples: list[AffordanceSample]) -> list[Afford
         base = _UNSAFE_ID_CHARS.sub("_", "__".join(relative.parts))
         if sample.class_id is not None:
             base = f"{base}__id{sample.class_id}"
-        sample_id, n = base, 0
-        while sample_id in taken:
-            n += 1
-            sample_id = f"{base}__{n}"
-        taken.add(sample_id)
-        result.append(dataclasses.replace(sample, sample_id=sample_id))
+        result.append(dataclasses.replace(sample, sample_id=_untaken(base, taken)))
     return result
+
+
+def _untaken(base: str, taken: set[str]) -> str:
+    """``base``, or ``base__N`` with the first ``N`` not in ``taken``; the id returned is added to it."""
+    sample_id, n = base, 0
+    while sample_id in taken:
+        n += 1
+        sample_id = f"{base}__{n}"
+    taken.add(sample_id)
+    return sample_id
 
 
 # --------------------------------------------------------------------------------------------

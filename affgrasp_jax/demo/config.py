@@ -32,9 +32,9 @@ class DemoConfig:
     ``qwen-stage2``; from random weights a model this small needs hours before its boxes use the
     image, ``docs/demo.md``), ``grpo`` from the SFT model, ``sam`` (on the part masks) from the
     SAM 2 base; a stage not retrained still runs ``grpo_check_steps`` GRPO steps from the SFT
-    model, to show the trainer at work (0: none). The models answer as ``segment`` says. ``eval_limit`` > 0 scores only the first samples of each
-    subset. ``grasp_scenes`` scenes of ``synth_val_seen`` are grasped in both candidate orders with
-    ``grasp``'s geometry.
+    model, to show the trainer at work (0: none). The models answer as ``segment`` says.
+    ``eval_limit`` > 0 scores only the first samples of each subset. ``grasp_scenes`` scenes of
+    ``synth_val_seen`` are grasped in both candidate orders with ``grasp``'s geometry.
     """
 
     synth: SynthConfig = dataclasses.field(default_factory=lambda: C.preset(SynthConfig, "demo"))

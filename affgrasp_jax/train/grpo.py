@@ -147,7 +147,8 @@ C.register_preset(GrpoTrainConfig, "tiny")(lambda: GrpoTrainConfig(
 # paper's rewards; the rate is the tiny model's, not the paper's 1e-6.
 C.register_preset(GrpoTrainConfig, "demo")(lambda: GrpoTrainConfig(
     model_preset="demo", lora=LoraConfig(rank=8, alpha=16.0, target=TEXT_LORA_TARGET),
-    synth=C.preset(SynthConfig, "demo-stage2"), train_subset="synth_train+synth_reasoning_train", segment=SHIPPED_SEGMENT,
+    synth=C.preset(SynthConfig, "demo-stage2"), train_subset="synth_train+synth_reasoning_train",
+    segment=SHIPPED_SEGMENT,
     sampler=SamplerConfig(max_new_tokens=128, temperature=0.5, group_size=8, prompt_buckets=(64, 128)),
     update=GrpoStepConfig(beta=0.04, temperature=0.5), prompts_per_step=16, steps=100,
     optim=OptimConfig(learning_rate=1e-3, schedule="cosine", min_lr_ratio=0.1, weight_decay=0.0),

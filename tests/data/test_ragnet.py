@@ -436,7 +436,7 @@ def test_subsets_joined_by_plus_are_pooled(tmp_path):
     assert [s.sample_id for s in pooled.samples] == ["mask__a", "mask__b", "mask__b__1", "mask__c"]
     assert pooled.samples[2].question == "where?"
     assert pooled.skips.counts == {"bad entry": 1, "missing file": 1}
-    assert [loaded.sample.sample_id for loaded in pooled.iter_loaded()] == ["mask__a", "mask__b", "mask__b__1", "mask__c"]
+    assert [loaded.sample.sample_id for loaded in pooled.iter_loaded()] == [s.sample_id for s in pooled.samples]
     assert [s.sample_id for s in open_subsets(tmp_path, "openx_train").samples] == ["mask__a", "mask__b"]
     for names in ("openx_train+", "openx_train+openx_train"):
         with pytest.raises(DataError, match="name each subset once"):
