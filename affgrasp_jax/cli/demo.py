@@ -9,7 +9,7 @@ from affgrasp_jax import config as C
 from affgrasp_jax.cli.common import FORMATTER, add_config_args, resolve
 
 EXAMPLES = """examples:
-  affgrasp demo --quick                 # the shipped models, a few GRPO steps: under 2 minutes on 2 cores
+  affgrasp demo --quick                 # the shipped models, a few GRPO steps: about 2 minutes on 2 cores
   affgrasp demo                         # GRPO and the SAM 2 part stage retrained from the shipped models
   affgrasp demo --long                  # SFT's last stage retrained from the shipped stage-2 model too
   affgrasp demo --quick --out /tmp/demo grasp_scenes=4 eval_limit=8"""
