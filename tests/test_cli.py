@@ -11,7 +11,7 @@ import numpy as np
 import pytest
 
 from affgrasp_jax import config as C
-from affgrasp_jax.cli import build_parser, main
+from affgrasp_jax.cli import build_parser, main, parse
 from affgrasp_jax.grasp_run import GraspRunConfig
 from affgrasp_jax.segmentation import SegmentConfig
 
@@ -79,6 +79,14 @@ def test_every_command_flag_is_a_known_config_flag():
     }
     found = _flags(build_parser())
     assert {path: dests - outside for path, dests in found.items() if dests - outside or path in sets_config} == sets_config
+
+
+def test_overrides_may_stand_before_and_after_the_flags(capsys):
+    args = parse(["train", "grpo", "--preset", "tiny", "steps=5", "--out", "runs/x", "seed=1", "eval_every=2"])
+    assert str(args.out) == "runs/x" and args.preset == "tiny" and args.overrides == ["steps=5", "seed=1", "eval_every=2"]
+    with pytest.raises(SystemExit):
+        parse(["train", "grpo", "--out", "runs/x", "steps=5", "--bogus"])
+    assert "unrecognized arguments: --bogus" in capsys.readouterr().err
 
 
 def test_data_flags_land_in_the_saved_config(synth_root, tmp_path):

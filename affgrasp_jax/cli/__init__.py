@@ -19,7 +19,7 @@ from affgrasp_jax.cli import eval as eval_cli
 from affgrasp_jax.cli.common import FORMATTER
 from affgrasp_jax.errors import InputError
 
-__all__ = ["build_parser", "main"]
+__all__ = ["build_parser", "main", "parse"]
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -37,10 +37,22 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def parse(argv: list[str] | None = None) -> argparse.Namespace:
+    """``argv`` parsed; ``key=value`` overrides may stand before and after the flags
+    (``train grpo --preset demo steps=5 --out runs/x seed=1``), kept in their order."""
+    parser = build_parser()
+    args, extra = parser.parse_known_args(argv)
+    # argparse takes one run of positional overrides; the ones after a flag come back unparsed
+    if extra and hasattr(args, "overrides") and all("=" in e and not e.startswith("-") for e in extra):
+        args.overrides = [*args.overrides, *extra]
+    elif extra:
+        parser.error(f"unrecognized arguments: {' '.join(extra)}")
+    return args
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``affgrasp``; returns the process exit status."""
-    parser = build_parser()
-    args = parser.parse_args(argv)
+    args = parse(argv)
     # force: an imported library may have configured the root logger already
     logging.basicConfig(level=logging.INFO if args.verbose else logging.WARNING, format="%(levelname)s %(name)s: %(message)s",
                         force=True)

@@ -10,7 +10,7 @@ from affgrasp_jax.config import ConfigError
 
 EXAMPLES = """examples:
   affgrasp plan --out runs/plan_7b_v5e16 --model qwen2p5_vl_7b --topology v5e:4x4 --mesh fsdp=16
-  affgrasp plan --out runs/plan_7b_v5p8 --model qwen2p5_vl_7b --topology v5p-8 --mesh fsdp=4 grpo.train_extra=.   # full fine-tuning
+  affgrasp plan --out runs/plan_7b_v5p8 --model qwen2p5_vl_7b --topology v5p-8 --mesh fsdp=4 grpo.lora.rank=0 'grpo.train_extra=^'   # full fine-tuning
   affgrasp plan --out runs/plan_3b --model qwen2p5_vl_3b --topology v5e-8 --mesh fsdp=8 --search   # micro-batches x remat
   affgrasp plan --out runs/plan_tiny --model tiny --topology cpu:2 --mesh fsdp=2 grpo.prompts_per_step=2 grpo.sampler.max_new_tokens=8
   affgrasp plan --out runs/plan_ckpt --topology v5e-16 grpo.model=ckpt/Qwen2.5-VL-7B-Instruct grpo.update.micro_batches=4

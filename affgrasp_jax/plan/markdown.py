@@ -96,7 +96,8 @@ def to_markdown(report: dict[str, Any], title: str) -> str:
         f"{', train_extra=' + repr(report['train_extra']) if report['train_extra'] else ''}; "
         f"{report['trainable_parameters'] / 1e9:.3f} B of {report['parameters'] / 1e9:.3f} B parameters train.", "",
         "Bytes per device (GB = 1e9 bytes); live state is what stays allocated through the program without being its "
-        "argument (the optimizer state during the rollout, the decode cache during the update).", "",
+        "argument (the optimizer state and any KL reference copy during the rollout, the decode cache during the "
+        "update).", "",
         *program_table(report), "", *[f"- {line}" for line in summary_lines(report)],
     ]
     if "search" in report:

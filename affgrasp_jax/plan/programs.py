@@ -32,7 +32,7 @@ from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer, process_im
 from affgrasp_jax.models.qwen2_5_vl.rollout import Rollout, RolloutEngine, bucket_length, for_tokenizer
 from affgrasp_jax.train.chat_batches import image_config
 from affgrasp_jax.train.grpo import GrpoTrainConfig, check_config
-from affgrasp_jax.train.grpo_step import make_update_step, prepare_update_batch
+from affgrasp_jax.train.grpo_step import make_update_step, prepare_update_batch, trains_base_weights
 from affgrasp_jax.train.optim import make_optimizer
 from affgrasp_jax.train.policy import model_config, update_batch_shardings
 from affgrasp_jax.train.sharding import build_mesh, fsdp_shardings
@@ -57,7 +57,8 @@ class Compiled:
 
 @dataclasses.dataclass
 class Policy:
-    """The abstract policy of a config on a mesh: graph, trainable / frozen / optimizer state (abstract arrays)."""
+    """The abstract policy of a config on a mesh: graph, trainable / frozen / optimizer state (abstract
+    arrays), and the KL reference's frozen copy of the trained weights where the update needs one."""
 
     model_config: Qwen2_5_VLConfig
     graphdef: nnx.GraphDef
@@ -65,6 +66,7 @@ class Policy:
     frozen: nnx.State
     opt_state: Any
     tx: Any
+    reference: nnx.State | None = None
 
 
 def abstract(tree: Any, shardings: Any) -> Any:
@@ -91,7 +93,10 @@ def abstract_policy(cfg: GrpoTrainConfig, mesh: Mesh) -> Policy:
     tx, _ = make_optimizer(cfg.optim, cfg.steps)
     opt_state = jax.eval_shape(tx.init, trainable)
     place = lambda tree: abstract(tree, fsdp_shardings(tree, mesh))
-    return Policy(config, graphdef, place(trainable), place(frozen), place(opt_state), tx)
+    trainable = place(trainable)
+    # the copy has the trained weights' shapes and shardings (``grpo_step.reference_weights``)
+    reference = trainable if cfg.update.beta and trains_base_weights(trainable) else None
+    return Policy(config, graphdef, trainable, place(frozen), place(opt_state), tx, reference)
 
 
 def image_grid(cfg: GrpoTrainConfig) -> tuple[int, int, int]:
@@ -189,7 +194,7 @@ def update_program(cfg: GrpoTrainConfig, mesh: Mesh, policy: Policy, text_tokens
     batch = update_batch(cfg, policy.model_config, text_tokens)
     batch = abstract(batch, update_batch_shardings(batch, mesh))
     step = make_update_step(policy.graphdef, policy.tx, cfg.update)
-    return _timed_compile("update", step.lower(policy.trainable, policy.opt_state, policy.frozen, batch),
+    return _timed_compile("update", step.lower(policy.trainable, policy.opt_state, policy.frozen, batch, policy.reference),
                           cfg.update.micro_batches)
 
 

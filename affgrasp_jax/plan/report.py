@@ -29,6 +29,7 @@ from affgrasp_jax.plan.hlo import matmul_flops
 from affgrasp_jax.plan.programs import Compiled, Policy
 from affgrasp_jax.train.flops import grpo_iteration_flops
 from affgrasp_jax.train.grpo import GrpoTrainConfig
+from affgrasp_jax.train.grpo_step import vision_trains
 
 GB = 1e9
 
@@ -105,7 +106,7 @@ def iteration_flops(cfg: GrpoTrainConfig, policy: Policy, prompt_tokens: int, im
     return grpo_iteration_flops(
         policy.model_config, prompts=cfg.prompts_per_step, group=cfg.sampler.group_size, prompt_tokens=prompt_tokens,
         image_patches=image_patches, completion_tokens=float(cfg.sampler.max_new_tokens), lora_rank=cfg.lora.rank,
-        lora_target=cfg.lora.target, reference=cfg.update.beta > 0)
+        lora_target=cfg.lora.target, reference=cfg.update.beta > 0, vision_trains=vision_trains(policy.trainable))
 
 
 def iteration_report(cfg: GrpoTrainConfig, policy: Policy, programs: list[Compiled], topology: Topology,
@@ -116,7 +117,9 @@ def iteration_report(cfg: GrpoTrainConfig, policy: Policy, programs: list[Compil
     cache_bytes = 0
     if decode is not None and decode.executable is not None:  # the decode buffer: the donated argument it returns
         cache_bytes = int(decode.executable.memory_analysis().alias_size_in_bytes)
-    resident = {"prefill": opt_bytes, "decode": opt_bytes, "update": cache_bytes}
+    # the rollout's programs leave out the optimizer state and the KL reference's copy, which stay allocated
+    reference_bytes = per_device_bytes(policy.reference) if policy.reference is not None else 0
+    resident = {"prefill": opt_bytes + reference_bytes, "decode": opt_bytes + reference_bytes, "update": cache_bytes}
     rows = [program_figures(p, resident[p.name], topology, margin) for p in programs]
     chips = topology.chips
     counted = iteration_flops(cfg, policy, prompt_tokens, image_patches)
@@ -124,7 +127,7 @@ def iteration_report(cfg: GrpoTrainConfig, policy: Policy, programs: list[Compil
         "topology": topology.name, "accelerator_type": topology.accelerator_type, "chip": dataclasses.asdict(topology.chip),
         "chips": chips, "compiler": compiler, "margin": margin,
         "state_bytes": {"trainable": per_device_bytes(policy.trainable), "frozen": per_device_bytes(policy.frozen),
-                        "opt_state": opt_bytes, "decode_cache": cache_bytes},
+                        "opt_state": opt_bytes, "reference": reference_bytes, "decode_cache": cache_bytes},
         "programs": rows, "fits": None if any(r["fits"] is None for r in rows) else all(r["fits"] for r in rows),
         "trainer_flops": counted,
         "xla_flops": _total(rows, "flops", chips),

@@ -122,6 +122,7 @@ def grpo_iteration_flops(
     lora_target: str = TEXT_LORA_TARGET,
     reference: bool = True,
     shared_prefix: bool = True,
+    vision_trains: bool = False,
 ) -> dict[str, float]:
     """Matmul FLOPs of one GRPO iteration: ``rollout``, ``update`` and their ``total``.
 
@@ -132,7 +133,9 @@ def grpo_iteration_flops(
     - ``rollout``: the vision tower once per image, the prefill of each prompt once (LM head on its
       last position), then the decoding of prompts x group rows: every sampled token but the last
       is fed back, attending to the prompt and the row's tokens so far, with the LM head on it.
-    - ``update``: the vision tower once per image, forward only; the teacher-forced policy pass
+    - ``update``: the vision tower once per image, forward only (with ``vision_trains``, some of
+      its weights training, forward and backward for the policy and once more for the reference
+      when ``reference``); the teacher-forced policy pass
       3x (forward and backward), whose prompt prefix runs once per group with ``shared_prefix``
       (its last position predicts the first token of all its samples) and once per row without;
       the LM head only on the positions that predict completion tokens; plus one forward of the
@@ -156,7 +159,8 @@ def grpo_iteration_flops(
         # the prompt's last position and every fed completion token predict a completion token
         teacher = text_forward_flops(config, rows, length + n - 1, (length + n) / 2, n)
         policy_tokens = rows * (length + n - 1)
-    update = vision + 3 * (teacher + lora(policy_tokens)) + (teacher if reference else 0.0)
+    vision_passes = (3 + reference) if vision_trains else 1
+    update = vision_passes * vision + 3 * (teacher + lora(policy_tokens)) + (teacher if reference else 0.0)
     return {"rollout": rollout, "update": update, "total": rollout + update}
 
 

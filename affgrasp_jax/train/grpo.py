@@ -5,7 +5,8 @@ the chat template, ``train.chat_batches``) -> G completions of each from the jit
 (prompt prefix shared, ``RolloutEngine``) -> decoded and scored by the jitted rewards
 (``rl.rewards.score``, the ``paper`` or ``visionreasoner`` preset) -> group advantages
 (``rl.grpo.group_advantages``) -> one jitted, donated update (``train.grpo_step``: the rollout's
-log-probs are the old policy's, the reference is the same weights with the adapters off).
+log-probs are the old policy's, the reference is the same weights with the adapters off, or
+the starting weights' frozen copy where base weights train).
 
 Every process of a multi-host run (``jax.distributed``) reads the same global batch and runs the
 same host-side steps (prompt encoding, decoding, rewards) on identical copies of the rollout, so
@@ -49,11 +50,15 @@ from affgrasp_jax.segmentation import SegmentConfig
 from affgrasp_jax.shipped import SHIPPED_SEGMENT
 from affgrasp_jax.train.chat_batches import ChatBatch
 from affgrasp_jax.train.flops import grpo_iteration_flops, measure_matmul_peak
-from affgrasp_jax.train.grpo_step import GrpoStepConfig, make_update_step, prepare_update_batch
+from affgrasp_jax.train.grpo_step import (
+    GrpoStepConfig, make_update_step, prepare_update_batch, reference_weights, vision_trains,
+)
 from affgrasp_jax.train.loop import LoopConfig, check_loop, run_loop
 from affgrasp_jax.train.optim import OptimConfig, check_optim
-from affgrasp_jax.train.policy import (HeldOutLog, PolicyTrainer, finish_run, log_start, open_run, place_update_batch,
-                                       run_report, to_host, train_batches)
+from affgrasp_jax.train.policy import (
+    HeldOutLog, PolicyTrainer, check_trained_weights, finish_run, log_start, open_run, place_update_batch, run_report,
+    to_host, train_batches,
+)
 from affgrasp_jax.train.sharding import MeshConfig, check_no_tensor_axis
 
 log = logging.getLogger(__name__)
@@ -85,7 +90,9 @@ class GrpoTrainConfig:
     (``data.synthetic.tokenizer``). ``dtype`` sets the compute dtype (``bfloat16``: mixed
     precision over float32 parameters), ``remat`` rematerialises each decoder layer in the
     backward pass. ``train_extra`` is a regex of parameter paths trained fully besides the
-    adapters. ``segment`` is how the model is asked (image square, user-turn template, answer
+    adapters (``lora.rank=0`` and ``train_extra="^"``: full fine-tuning); where it matches any,
+    the KL reference is a frozen copy of the starting weights (``grpo_step.reference_weights``)
+    instead of the adapters switched off. ``segment`` is how the model is asked (image square, user-turn template, answer
     schema) and, with its ``max_new_tokens``, how the held-out greedy answers are drawn;
     ``sampler`` draws the training groups (``group_size`` is G; its stop and pad ids are the
     tokenizer's). ``prompts_per_step`` prompts x G completions make one step's batch.
@@ -168,10 +175,7 @@ def check_config(cfg: GrpoTrainConfig) -> None:
     C.check_ranges(cfg)
     check_loop(loop_config(cfg))
     check_optim(cfg.optim, cfg.steps)
-    if cfg.lora.rank == 0:
-        # the reference policy is the trained weights with their adapters off: without adapters
-        # it would be the policy itself
-        raise C.ConfigError("lora.rank must be > 0: the KL reference is the model with its adapters off")
+    check_trained_weights(cfg)
     if cfg.rewards.schema != cfg.segment.schema:
         raise C.ConfigError(f"rewards.schema {cfg.rewards.schema!r} must match segment.schema {cfg.segment.schema!r} "
                             "(the prompt asks for the answer keys the rewards read)")
@@ -215,6 +219,8 @@ class GrpoTrainer(PolicyTrainer):
         self.sampler = for_tokenizer(cfg.sampler, self.tokenizer)
         self.engine = RolloutEngine(self.graphdef, self.model_config, self.sampler, self.mesh)
         self.update = make_update_step(self.graphdef, self.tx, cfg.update)
+        # the KL reference's frozen copy where base weights train (None: the adapters switched off)
+        self.reference = reference_weights(self._trainable) if cfg.update.beta else None
         self.last_samples: list[dict[str, Any]] = []  # a few records of the last iteration's first group
         self._peak_flops = cfg.peak_flops
 
@@ -236,7 +242,7 @@ class GrpoTrainer(PolicyTrainer):
             self.model_config, prompts=int(real.sum()), group=self.group,
             prompt_tokens=int(round(prompts.attention_mask[real].sum(1).mean())), image_patches=int(np.prod(self.grid)),
             completion_tokens=float(lengths.mean()), lora_rank=self.cfg.lora.rank, lora_target=self.cfg.lora.target,
-            reference=self.cfg.update.beta > 0)["total"]
+            reference=self.cfg.update.beta > 0, vision_trains=vision_trains(self._trainable))["total"]
 
     def iteration(self, state: dict[str, Any], prompts: ChatBatch, step: int) -> tuple[dict[str, Any], dict[str, float]]:
         """One GRPO step from ``prompts``: rollout, rewards, advantages, update; returns the new state
@@ -257,7 +263,7 @@ class GrpoTrainer(PolicyTrainer):
         batch = prepare_update_batch(self.model_config, rollout, advantages, prompts.pixel_values, prompts.image_grid_thw,
                                      group_size=group, micro_batches=cfg.update.micro_batches)
         trainable, opt_state, update_metrics = self.update(state["trainable"], state["opt_state"], self.frozen,
-                                                           place_update_batch(batch, self.mesh))
+                                                           place_update_batch(batch, self.mesh), self.reference)
         update_metrics = {k: float(to_host(v)) for k, v in update_metrics.items()}
         finished = time.perf_counter()
         lengths = np.asarray(rollout.lengths)[valid]

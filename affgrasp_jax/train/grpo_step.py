@@ -23,7 +23,8 @@ Three parts, host to device:
   the per-token entropy of ``softmax(logits / temperature)``.
 - ``make_update_step`` (jit): policy log-probs with gradient, reference log-probs of the same
   trainable state with its adapters zeroed (``lora.without_adapters``: no second copy of the
-  weights), ``rl.grpo.grpo_loss`` against the rollout's log-probs as the old policy (one optimizer
+  weights) or, where base weights train too (``train_extra``, full fine-tuning), of
+  ``reference_weights``' frozen copy of those weights, ``rl.grpo.grpo_loss`` against the rollout's log-probs as the old policy (one optimizer
   step per rollout, so no old-policy pass), gradients accumulated over the micro-batches by a
   ``lax.scan``, and ``optim.guarded_update``.
 
@@ -50,8 +51,8 @@ from affgrasp_jax.models.qwen2_5_vl.rollout import Rollout
 from affgrasp_jax.rl.grpo import Aggregation, grpo_loss
 from affgrasp_jax.train.optim import guarded_update
 
-UpdateStep = Callable[[nnx.State, optax.OptState, nnx.State, dict[str, Any]],
-                      tuple[nnx.State, optax.OptState, dict[str, jax.Array]]]
+# step(trainable, opt_state, frozen, batch, reference=None)
+UpdateStep = Callable[..., tuple[nnx.State, optax.OptState, dict[str, jax.Array]]]
 
 
 @dataclasses.dataclass(frozen=True)
@@ -265,25 +266,51 @@ def micro_batch_weights(completion_mask: jax.Array, aggregation: Aggregation) ->
     return rows / jnp.maximum(rows.sum(), 1.0), token_weights
 
 
+def trains_base_weights(trainable: nnx.State) -> bool:
+    """Whether ``trainable`` holds more than LoRA adapters (``train_extra`` paths, full fine-tuning)."""
+    return any(not isinstance(var, lora.LoRAParam) for _, var in nnx.to_flat_state(trainable))
+
+
+def vision_trains(trainable: nnx.State) -> bool:
+    """Whether any of ``trainable`` lies in the vision tower (then its features differ between the
+    policy and the reference, and carry gradients)."""
+    return any(path[0] == "visual" for path, _ in nnx.to_flat_state(trainable))
+
+
+def reference_weights(trainable: nnx.State) -> nnx.State | None:
+    """What the update step needs besides ``frozen`` to run the KL reference, the policy as it is now.
+
+    ``None`` when only adapters train: the reference is then the current ``trainable`` with its
+    adapters zeroed, inside the step, with no copy. Where base weights train too, that would drift
+    with them, so the reference is ``trainable`` as given (call it before the first update), adapters
+    zeroed: the frozen copy of the trained weights, placed as they are (sharded like the policy).
+    """
+    return lora.without_adapters(trainable) if trains_base_weights(trainable) else None
+
+
 def make_update_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, cfg: GrpoStepConfig) -> UpdateStep:
-    """The jitted ``step(trainable, opt_state, frozen, batch) -> (trainable, opt_state, metrics)``.
+    """The jitted ``step(trainable, opt_state, frozen, batch, reference=None) -> (trainable, opt_state, metrics)``.
 
     ``graphdef``, ``trainable`` and ``frozen`` are ``lora.split_trainable``'s; ``batch`` is
-    ``prepare_update_batch``'s with ``cfg.micro_batches`` chunks. ``trainable`` and ``opt_state``
-    are donated: use the returned ones. Metrics: ``loss``, ``clip_fraction``, ``ratio_mean``,
-    ``entropy``, ``kl`` (when ``cfg.beta`` > 0), ``grad_norm`` and ``skipped`` (1.0 when a
-    non-finite loss or gradient left the state unchanged).
+    ``prepare_update_batch``'s with ``cfg.micro_batches`` chunks; ``reference`` is
+    ``reference_weights`` of the starting ``trainable`` (needed, when ``cfg.beta`` > 0, where base
+    weights train). ``trainable`` and ``opt_state`` are donated: use the returned ones. Metrics:
+    ``loss``, ``clip_fraction``, ``ratio_mean``, ``entropy``, ``kl`` (when ``cfg.beta`` > 0),
+    ``grad_norm`` and ``skipped`` (1.0 when a non-finite loss or gradient left the state unchanged).
     """
 
-    def step(trainable: nnx.State, opt_state: optax.OptState, frozen: nnx.State,
-             batch: dict[str, Any]) -> tuple[nnx.State, optax.OptState, dict[str, jax.Array]]:
+    def step(trainable: nnx.State, opt_state: optax.OptState, frozen: nnx.State, batch: dict[str, Any],
+             reference: nnx.State | None = None) -> tuple[nnx.State, optax.OptState, dict[str, jax.Array]]:
         if batch["completion_ids"].shape[0] != cfg.micro_batches:
             raise ValueError(f"the batch holds {batch['completion_ids'].shape[0]} micro-batches, the step is "
                              f"configured for {cfg.micro_batches} (prepare_update_batch(micro_batches=...))")
+        if cfg.beta and reference is None:
+            if trains_base_weights(trainable):
+                raise ValueError("base weights train (train_extra): the KL reference needs their frozen copy, "
+                                 "step(..., reference=reference_weights(trainable)) before the first update")
+            reference = lora.without_adapters(trainable)
         loss_weights, token_weights = micro_batch_weights(batch["completion_mask"], cfg.aggregation)
-        # the reference differs from the policy only in the adapters: with none in the vision tower
-        # its features are the same for both passes and carry no gradient
-        vision_frozen = all(path[0] != "visual" for path, _ in nnx.to_flat_state(trainable))
+        vision_frozen = not vision_trains(trainable)
 
         def accumulate(grads: nnx.State, xs: tuple[dict[str, Any], jax.Array]) -> tuple[nnx.State, tuple[jax.Array, dict]]:
             mb, weight = xs
@@ -297,7 +324,7 @@ def make_update_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, c
 
             ref_logps = None
             if cfg.beta:
-                ref_logps = jax.lax.stop_gradient(logprobs((lora.without_adapters(trainable), frozen))[0])
+                ref_logps = jax.lax.stop_gradient(logprobs((reference, frozen))[0])
 
             def loss_fn(params: nnx.State) -> tuple[jax.Array, dict[str, jax.Array]]:
                 logps, entropy = logprobs((params, frozen))

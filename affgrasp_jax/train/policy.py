@@ -75,6 +75,18 @@ class PolicyConfig(Protocol):
     mesh: MeshConfig
 
 
+def check_trained_weights(cfg: PolicyConfig) -> None:
+    """``ConfigError`` when nothing would train, or when ``export`` asks for the adapters alone
+    while other weights train too (they would be missing from the PEFT folder)."""
+    if not cfg.lora.rank and not cfg.train_extra:
+        raise C.ConfigError("nothing would train: set lora.rank > 0 or train_extra (a regex of parameter paths; "
+                            "full fine-tuning: lora.rank=0 'train_extra=^')")
+    if cfg.export in ("adapters", "both") and (cfg.train_extra or not cfg.lora.rank):
+        raise C.ConfigError(f"export={cfg.export} writes the LoRA adapters alone, but "
+                            + (f"train_extra {cfg.train_extra!r} trains other weights too" if cfg.train_extra
+                               else "lora.rank is 0") + ": use export=merged")
+
+
 def model_config(cfg: PolicyConfig) -> Qwen2_5_VLConfig:
     """The policy's model config: ``cfg.model``'s ``config.json`` (no weights read) or ``cfg.model_preset``,
     with the run's ``remat`` and ``dtype``."""

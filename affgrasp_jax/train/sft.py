@@ -45,8 +45,10 @@ from affgrasp_jax.train.chat_batches import ChatBatch
 from affgrasp_jax.train.grpo import TINY_TEMPLATE
 from affgrasp_jax.train.loop import LoopConfig, check_loop, run_loop
 from affgrasp_jax.train.optim import OptimConfig, check_optim
-from affgrasp_jax.train.policy import (HeldOutLog, PolicyTrainer, finish_run, log_start, open_run, place_update_batch,
-                                       run_report, to_host, train_batches)
+from affgrasp_jax.train.policy import (
+    HeldOutLog, PolicyTrainer, check_trained_weights, finish_run, log_start, open_run, place_update_batch, run_report,
+    to_host, train_batches,
+)
 from affgrasp_jax.train.sft_step import make_sft_step, sft_batch, sft_target
 from affgrasp_jax.train.sharding import MeshConfig, check_no_tensor_axis
 
@@ -155,8 +157,7 @@ def check_config(cfg: SftTrainConfig) -> None:
         raise C.ConfigError(f"epochs must be > 0 when steps is 0, got {cfg.epochs}")
     if cfg.batch_size % cfg.micro_batches:
         raise C.ConfigError(f"batch_size {cfg.batch_size} must divide into micro_batches {cfg.micro_batches}")
-    if not cfg.lora.rank and not cfg.train_extra:
-        raise C.ConfigError("nothing would train: set lora.rank > 0 or train_extra (a regex of parameter paths)")
+    check_trained_weights(cfg)
     if cfg.rewards.schema != cfg.segment.schema:
         raise C.ConfigError(f"rewards.schema {cfg.rewards.schema!r} must match segment.schema {cfg.segment.schema!r}")
     check_no_tensor_axis(cfg.mesh)

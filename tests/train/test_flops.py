@@ -89,6 +89,9 @@ def test_grpo_iteration_parts():
     assert flops["total"] == flops["rollout"] + flops["update"]
     no_ref = grpo_iteration_flops(TOY, **shape, reference=False)
     assert flops["update"] - no_ref["update"] == prefill + decode
+    # a training vision tower runs forward and backward for the policy, forward for the reference
+    assert grpo_iteration_flops(TOY, **shape, vision_trains=True)["update"] == flops["update"] + 3 * vision
+    assert grpo_iteration_flops(TOY, **shape, vision_trains=True, reference=False)["update"] == no_ref["update"] + 2 * vision
     # a row-per-prompt update recomputes the prefix for every sample; with G = 1 both are the same pass
     assert grpo_iteration_flops(TOY, **shape, shared_prefix=False)["update"] > flops["update"]
     single = {**shape, "group": 1}

@@ -22,6 +22,7 @@ from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig
 from affgrasp_jax.rl.grpo import group_advantages, grpo_loss
 from affgrasp_jax.train.grpo_step import (
     GrpoStepConfig, completion_logprobs, image_features, make_update_step, micro_batch_weights, prepare_update_batch,
+    reference_weights,
 )
 from affgrasp_jax.train.optim import OptimConfig, make_optimizer
 
@@ -380,6 +381,41 @@ def test_only_lora_params_train_and_the_base_stays_the_reference(model, trained_
     batch = trained_run["batch"]
     chex.assert_trees_all_close(policy_logprobs(model, lora.without_adapters(adapters), batch), policy_logprobs(model, zero, batch),
                                 atol=1e-6)
+
+
+def test_full_fine_tuning_keeps_the_starting_weights_as_the_kl_reference(first_rollout):
+    """Base weights train (``train_extra``, vision tower included): the reference is their copy from
+    before the first update, not the moving weights with the adapters off."""
+    net = Qwen2_5_VLForConditionalGeneration(CONFIG, rngs=nnx.Rngs(0))  # the fixture's base: it sampled first_rollout
+    lora.apply_lora(net, lora.LoraConfig(rank=4, target=TEXT_LORA_TARGET), rngs=nnx.Rngs(1))
+    graphdef, start, frozen = lora.split_trainable(net, "^")
+    reference = reference_weights(start)
+    tx, _ = make_optimizer(OPTIM, 10)
+    step = make_update_step(graphdef, tx, STEP)
+    rewards = np.asarray([1.0, 0.0, 1.0, 0.0, 0.0, 1.0, 0.0, 1.0])
+    batch = update_batch(first_rollout, group_advantages(rewards, 4), 4)
+    with pytest.raises(ValueError, match="frozen copy"):
+        jax.eval_shape(step, start, tx.init(start), frozen, batch)
+    weights, opt_state, history = copy(start), tx.init(start), []
+    with jax.default_matmul_precision("highest"):
+        for _ in range(3):
+            before = copy(weights)
+            weights, opt_state, metrics = step(weights, opt_state, frozen, batch, reference)
+            history.append({k: float(v) for k, v in metrics.items()})
+        assert history[0]["kl"] == 0.0 and all(h["skipped"] == 0.0 for h in history)
+        moved = {path: float(jnp.abs(new.get_value() - old.get_value()).max())
+                 for (path, new), (_, old) in zip(nnx.to_flat_state(weights), nnx.to_flat_state(start))}
+        # base weights trained, the vision tower's too
+        assert moved[("visual", "merger", "fc1", "kernel")] > 0 and moved[("model", "layers", 0, "mlp", "up_proj", "kernel")] > 0
+        logps = lambda *states: jitted(completion_logprobs, graphdef, 1.0)(*states, inputs=first_chunk(batch))[0]
+        chunk = first_chunk(batch)
+        kl_to = lambda ref: float(grpo_loss(logps(before, frozen), chunk["old_logps"], ref, chunk["advantages"],
+                                            chunk["completion_mask"], beta=STEP.beta)[1]["kl"])
+        # the third step's KL is the one to the starting weights (before it, the policy was ``before``)
+        assert history[2]["kl"] == pytest.approx(kl_to(logps(start, frozen)), rel=1e-4)
+        # which is not the KL to the moved weights with their adapters off
+        assert abs(kl_to(logps(lora.without_adapters(before), frozen)) - history[2]["kl"]) > 0.1 * history[2]["kl"]
+    assert history[2]["kl"] > 1e-4
 
 
 def test_non_finite_steps_leave_the_state_unchanged(model, trained_run, steps):

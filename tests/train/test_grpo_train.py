@@ -135,7 +135,8 @@ def test_a_run_killed_mid_way_resumes_to_the_same_parameters(trainer, uninterrup
 
 
 @pytest.mark.parametrize("change, message", [
-    ({"lora": dataclasses.replace(C.preset(GrpoTrainConfig, "tiny").lora, rank=0)}, "lora.rank must be > 0"),
+    ({"lora": dataclasses.replace(C.preset(GrpoTrainConfig, "tiny").lora, rank=0)}, "nothing would train"),
+    ({"train_extra": "^", "export": "adapters"}, "writes the LoRA adapters alone"),
     ({"rewards": RewardConfig(schema="visionreasoner")}, "must match segment.schema"),
     ({"update": GrpoStepConfig(temperature=0.7)}, "must equal sampler.temperature"),
     ({"update": GrpoStepConfig(micro_batches=3)}, "must divide into update.micro_batches"),
