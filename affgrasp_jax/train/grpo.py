@@ -277,7 +277,7 @@ class GrpoTrainer(PolicyTrainer):
             "completion_len_max": float(lengths.max(initial=0)),
             "completion_cut_fraction": float((lengths >= budget).mean()) if lengths.size else 0.0,
             "zero_std_groups": float((totals.std(axis=1) == 0).mean()) if totals.size else 0.0,
-            "valid_prompts": float(prompts.valid.sum()),
+            "valid_prompts": float(prompts.valid.sum()), "long_prompts": float(self.long_prompts),
             "tokens_per_s": float(np.asarray(rollout.lengths).sum() / seconds),
             "tflop": flops / 1e12, "mfu": flops / seconds / self.peak_flops,
             "time/rollout_s": rolled - started, "time/rewards_s": scored - rolled, "time/update_s": finished - scored,

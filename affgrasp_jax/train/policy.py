@@ -185,7 +185,9 @@ class PolicyTrainer:
     It holds no run in progress: ``initial_state()`` is a run's fresh state, and ``evaluate`` and
     ``export`` take the state to use, so one trainer (one set of compiled programs) serves every
     run of its config. ``rows`` is the number of sequences a step's batch holds (the mesh's data
-    axes must divide it); ``prompt_buckets`` the prompt lengths the held-out greedy rollout pads to.
+    axes must divide it); ``prompt_buckets`` the prompt lengths the held-out greedy rollout pads to
+    (and the sampling one, for GRPO): a longer prompt is left out of its batch, counted in
+    ``long_prompts`` and logged.
     """
 
     def __init__(self, cfg: PolicyConfig, rows: int, prompt_buckets: Sequence[int], mesh: Mesh | None = None):
@@ -204,6 +206,8 @@ class PolicyTrainer:
         self.grid = tuple(int(v) for v in process_images([np.zeros((size, size, 3), np.uint8)],
                                                          image_config(cfg.segment))["image_grid_thw"][0])
         self.base_key = jax.random.key(cfg.seed)
+        self.max_prompt_tokens = max(prompt_buckets)
+        self.long_prompts = 0  # prompts left out for exceeding the largest bucket, over the trainer's life
 
     @property
     def trainable_parameters(self) -> int:
@@ -216,9 +220,19 @@ class PolicyTrainer:
         return {"trainable": trainable, "opt_state": place_state(self.tx.init(trainable), self.mesh)}
 
     def chat_batch(self, batch: dict[str, np.ndarray], subset: Subset) -> ChatBatch:
-        """A pipeline batch of ``subset`` as prompts and targets."""
-        return chat_batch(batch, subset, self.tokenizer, self.cfg.segment, self.grid,
-                          self.model_config.vision.spatial_merge_size)
+        """A pipeline batch of ``subset`` as prompts and targets; a prompt longer than the largest
+        prompt bucket becomes a placeholder row (counted in ``long_prompts``, logged)."""
+        encode = lambda batch: chat_batch(batch, subset, self.tokenizer, self.cfg.segment, self.grid,
+                                          self.model_config.vision.spatial_merge_size)
+        prompts = encode(batch)
+        too_long = prompts.valid & (prompts.attention_mask.sum(axis=1) > self.max_prompt_tokens)
+        if not too_long.any():
+            return prompts
+        self.long_prompts += int(too_long.sum())
+        log.warning("%d prompt(s) longer than the largest prompt bucket (%d tokens) left out (%s); %d so far",
+                    too_long.sum(), self.max_prompt_tokens, ", ".join(np.asarray(prompts.sample_ids)[too_long]),
+                    self.long_prompts)
+        return encode(dict(batch, valid=np.asarray(batch["valid"], bool) & ~too_long))
 
     def rollout(self, engine: RolloutEngine, trainable: Any, prompts: ChatBatch, key: jax.Array) -> Rollout:
         """``engine``'s completions of ``prompts`` under the policy ``trainable``, on host copies."""
@@ -355,7 +369,7 @@ def run_report(trainer: PolicyTrainer, run: LoopResult) -> dict[str, Any]:
     return {"step": run.step, "steps": trainer.cfg.steps, "mesh": dict(trainer.mesh.shape),
             "processes": jax.process_count(), "mean_step_s": run.mean_step_s,
             "trainable_parameters": trainer.trainable_parameters, "skipped_steps": run.skipped_steps,
-            "stopped": run.stopped}
+            "long_prompts": trainer.long_prompts, "stopped": run.stopped}
 
 
 def finish_run(trainer: PolicyTrainer, run: LoopResult, out: Path, curves: Sequence[str],

@@ -242,7 +242,8 @@ class SftTrainer(PolicyTrainer):
         """One optimizer step on a ``batch``'s arrays; returns the new state and the step's metrics."""
         trainable, opt_state, metrics = self.step(state["trainable"], state["opt_state"], self.frozen, batch)
         metrics = {k: float(to_host(v)) for k, v in metrics.items()}
-        return {"trainable": trainable, "opt_state": opt_state}, metrics | {"long_targets": float(self.long_targets)}
+        return {"trainable": trainable, "opt_state": opt_state}, metrics | {"long_targets": float(self.long_targets),
+                                                                          "long_prompts": float(self.long_prompts)}
 
 
 def resolved_steps(cfg: SftTrainConfig, samples: int) -> int:

@@ -149,6 +149,24 @@ def test_configs_that_cannot_work_are_refused(synth_root, change, message):
         check_config(tiny_config(synth_root, **change))
 
 
+def test_prompts_longer_than_the_largest_bucket_become_counted_placeholders(trainer, synth_root, monkeypatch):
+    from affgrasp_jax.data.ragnet import open_subset
+    from affgrasp_jax.train.policy import train_batches
+
+    subset = open_subset(synth_root, "synth_train")
+    batch = next(iter(train_batches(subset, trainer.cfg.segment, steps=1, batch_size=8, seed=0)))
+    lengths = trainer.chat_batch(batch, subset).attention_mask.sum(axis=1)
+    assert lengths.min() < lengths.max(), "the instructions must differ in length for this test"
+    monkeypatch.setattr(trainer, "max_prompt_tokens", int(lengths.max()) - 1)
+    monkeypatch.setattr(trainer, "long_prompts", 0)
+    prompts = trainer.chat_batch(batch, subset)
+    too_long = lengths > trainer.max_prompt_tokens
+    np.testing.assert_array_equal(prompts.valid, np.asarray(batch["valid"], bool) & ~too_long)
+    assert trainer.long_prompts == int(too_long.sum()) > 0
+    assert prompts.input_ids.shape[1] <= trainer.max_prompt_tokens  # the left-out rows pad nothing
+    assert all(prompts.targets[i] == [] for i in np.flatnonzero(too_long))
+
+
 def test_greedy_sampling_is_refused(synth_root):
     from affgrasp_jax.train.grpo import check_config
 
