@@ -186,7 +186,7 @@ class PolicyTrainer:
     ``export`` take the state to use, so one trainer (one set of compiled programs) serves every
     run of its config. ``rows`` is the number of sequences a step's batch holds (the mesh's data
     axes must divide it); ``prompt_buckets`` the prompt lengths the held-out greedy rollout pads to
-    (and the sampling one, for GRPO): a longer prompt is left out of its batch, counted in
+    (and the sampling one, for GRPO): a longer prompt is left out of a rollout's batch, counted in
     ``long_prompts`` and logged.
     """
 
@@ -219,14 +219,15 @@ class PolicyTrainer:
         trainable = jax.tree.map(jnp.copy, self._trainable)  # the steps donate their input
         return {"trainable": trainable, "opt_state": place_state(self.tx.init(trainable), self.mesh)}
 
-    def chat_batch(self, batch: dict[str, np.ndarray], subset: Subset) -> ChatBatch:
-        """A pipeline batch of ``subset`` as prompts and targets; a prompt longer than the largest
-        prompt bucket becomes a placeholder row (counted in ``long_prompts``, logged)."""
+    def chat_batch(self, batch: dict[str, np.ndarray], subset: Subset, rollout: bool = True) -> ChatBatch:
+        """A pipeline batch of ``subset`` as prompts and targets. For a ``rollout`` (whose buckets bound
+        the prompt length), a prompt longer than the largest prompt bucket becomes a placeholder row
+        (counted in ``long_prompts``, logged)."""
         encode = lambda batch: chat_batch(batch, subset, self.tokenizer, self.cfg.segment, self.grid,
                                           self.model_config.vision.spatial_merge_size)
         prompts = encode(batch)
         too_long = prompts.valid & (prompts.attention_mask.sum(axis=1) > self.max_prompt_tokens)
-        if not too_long.any():
+        if not rollout or not too_long.any():
             return prompts
         self.long_prompts += int(too_long.sum())
         log.warning("%d prompt(s) longer than the largest prompt bucket (%d tokens) left out (%s); %d so far",

@@ -283,7 +283,7 @@ def train_sft(cfg: SftTrainConfig, out: str | Path, *, stop_after: int | None = 
         held_out.start(state)
 
     def prepare(batch: dict[str, Any], _: int) -> dict[str, Any]:
-        prompts = trainer.chat_batch(batch, train_subset)
+        prompts = trainer.chat_batch(batch, train_subset, rollout=False)  # teacher forcing takes any length
         texts = [("" if not ok else targets[sid] if targets is not None else
                   sft_target(train_subset.samples[int(index)], items))
                  for index, sid, items, ok in zip(batch["index"], prompts.sample_ids, prompts.targets, prompts.valid)]

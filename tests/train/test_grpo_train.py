@@ -165,6 +165,10 @@ def test_prompts_longer_than_the_largest_bucket_become_counted_placeholders(trai
     assert trainer.long_prompts == int(too_long.sum()) > 0
     assert prompts.input_ids.shape[1] <= trainer.max_prompt_tokens  # the left-out rows pad nothing
     assert all(prompts.targets[i] == [] for i in np.flatnonzero(too_long))
+    # teacher forcing (SFT) has no bucket to fit: nothing is left out
+    kept = trainer.chat_batch(batch, subset, rollout=False)
+    np.testing.assert_array_equal(kept.valid, np.asarray(batch["valid"], bool))
+    assert trainer.long_prompts == int(too_long.sum())
 
 
 def test_greedy_sampling_is_refused(synth_root):
