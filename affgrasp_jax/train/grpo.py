@@ -221,6 +221,7 @@ class GrpoTrainer(PolicyTrainer):
         self.update = make_update_step(self.graphdef, self.tx, cfg.update)
         # the KL reference's frozen copy where base weights train (None: the adapters switched off)
         self.reference = reference_weights(self._trainable) if cfg.update.beta else None
+        self.vision_trains = vision_trains(self._trainable)
         self.last_samples: list[dict[str, Any]] = []  # a few records of the last iteration's first group
         self._peak_flops = cfg.peak_flops
 
@@ -242,7 +243,7 @@ class GrpoTrainer(PolicyTrainer):
             self.model_config, prompts=int(real.sum()), group=self.group,
             prompt_tokens=int(round(prompts.attention_mask[real].sum(1).mean())), image_patches=int(np.prod(self.grid)),
             completion_tokens=float(lengths.mean()), lora_rank=self.cfg.lora.rank, lora_target=self.cfg.lora.target,
-            reference=self.cfg.update.beta > 0, vision_trains=vision_trains(self._trainable))["total"]
+            reference=self.cfg.update.beta > 0, vision_trains=self.vision_trains)["total"]
 
     def iteration(self, state: dict[str, Any], prompts: ChatBatch, step: int) -> tuple[dict[str, Any], dict[str, float]]:
         """One GRPO step from ``prompts``: rollout, rewards, advantages, update; returns the new state

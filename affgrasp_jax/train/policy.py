@@ -81,10 +81,9 @@ def check_trained_weights(cfg: PolicyConfig) -> None:
     if not cfg.lora.rank and not cfg.train_extra:
         raise C.ConfigError("nothing would train: set lora.rank > 0 or train_extra (a regex of parameter paths; "
                             "full fine-tuning: lora.rank=0 'train_extra=^')")
-    if cfg.export in ("adapters", "both") and (cfg.train_extra or not cfg.lora.rank):
-        raise C.ConfigError(f"export={cfg.export} writes the LoRA adapters alone, but "
-                            + (f"train_extra {cfg.train_extra!r} trains other weights too" if cfg.train_extra
-                               else "lora.rank is 0") + ": use export=merged")
+    if cfg.export in ("adapters", "both") and cfg.train_extra:
+        raise C.ConfigError(f"export={cfg.export} writes the LoRA adapters alone, but train_extra "
+                            f"{cfg.train_extra!r} trains other weights too: use export=merged")
 
 
 def model_config(cfg: PolicyConfig) -> Qwen2_5_VLConfig:
