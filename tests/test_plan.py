@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import gzip
 import json
 import re
 
@@ -139,6 +140,10 @@ def test_plan_command_on_fake_cpu_devices(tmp_path, capsys):
     assert "fake CPU devices" in (out / "plan.md").read_text()
     assert C.load_file(out / "config.yaml")["topology"] == "cpu:2"
     assert "plan.json and plan.md" in capsys.readouterr().out
+    # the programs' HLO is kept: their figures can be counted again without compiling
+    for row in report["programs"]:
+        with gzip.open(out / "hlo" / f"{row['program']}.hlo.gz", "rt") as f:
+            assert matmul_flops(f.read(), row["repeats"]) == row["matmul_flops"] > 0
 
 
 @pytest.mark.skipif(not libtpu_available(), reason="libtpu is not installed (pip install 'affgrasp-jax[plan]'): "
@@ -192,7 +197,8 @@ def test_a_compile_process_that_dies_is_one_line_saying_how():
 
 def test_matmul_flops_count_the_convolutions_the_tpu_compiler_writes_for_dots():
     """The TPU compiler rewrites dots as convolutions (lines as libtpu prints them): features in per
-    group times window positions per output, a batch dimension encoded as a window dilated as wide."""
+    group times the window taps that read an input element, a batch dimension encoded as a window
+    dilated as wide (one tap per output), a padded window only where it overlaps the input."""
     hlo = "\n".join([
         "fused_computation {",
         "  %param_0 = f32[32,16]{1,0:T(8,128)} parameter(0)",
@@ -210,5 +216,51 @@ def test_matmul_flops_count_the_convolutions_the_tpu_compiler_writes_for_dots():
         "  %param_1 = f32[3,5]{1,0} parameter(1)",
         "  ROOT %convolution.3 = f32[4,5]{1,0} convolution(%param_0, %param_1), dim_labels=bf_io->bf, feature_group_count=4",
         "}",
+        # an outer product as a window over a 1-long input padded to 13: each of the 7 outputs reads 1 tap of 7
+        "fused_computation.4 {",
+        "  %param_0 = f32[6,1,3]{2,1,0} parameter(0)",
+        "  %param_1 = f32[7,3,5]{2,1,0} parameter(1)",
+        "  ROOT %convolution.4 = f32[6,7,5]{2,1,0} convolution(%param_0, %param_1), window={size=7 pad=6_6 rhs_reversal=1}, "
+        "dim_labels=b0f_0io->b0f",
+        "}",
+        "ENTRY %main (p: f32[32,16]) -> f32[32,24] {",
+        *[f"  %fusion.{i} = f32[1]{{0}} fusion(%p), kind=kOutput, calls=%fused_computation{suffix}"
+          for i, suffix in enumerate(["", ".2", ".3", ".4"])],
+        "}",
     ])
-    assert matmul_flops(hlo) == 2 * 32 * 24 * 16 + 2 * (2 * 16 * 16) * 8 + 2 * 4 * 5 * 3
+    assert matmul_flops(hlo) == 2 * 32 * 24 * 16 + 2 * (2 * 16 * 16) * 8 + 2 * 4 * 5 * 3 + 2 * 6 * 7 * 5 * 3
+
+
+def test_matmul_flops_count_each_loop_trip():
+    """A loop body counts once per trip: ``known_trip_count`` (the CPU compiler's), or a condition
+    ``i < N`` with the body adding a constant step to ``i`` (the TPU compiler's windowed einsums, here
+    8 / 2 = 4 trips); a top-level loop with a data-dependent stop runs ``unknown_trips`` times, the
+    computations it does not reach not at all."""
+    def loop(name: str, extra: str = "") -> list[str]:
+        return [f"%{name}.body (p: (u32[], f32[4,8])) -> (u32[], f32[4,8]) {{",
+                "  %p = (u32[], f32[4,8]) parameter(0)",
+                "  %i = u32[]{:T(128)} get-tuple-element(%p), index=0",
+                "  %x = f32[4,8]{1,0} get-tuple-element(%p), index=1",
+                "  %w = f32[8,8]{1,0} constant({...})",
+                "  %step = u32[]{:T(128)} constant(2)",
+                "  %next = u32[]{:T(128)} add(%i, %step)",
+                "  %dot.1 = f32[4,8]{1,0} dot(%x, %w), lhs_contracting_dims={1}, rhs_contracting_dims={0}",
+                "  ROOT %t = (u32[]{:T(128)}, f32[4,8]{1,0}) tuple(%next, /*index=1*/%dot.1)",
+                "}",
+                f"%{name}.cond (p: (u32[], f32[4,8])) -> pred[] {{",
+                "  %p = (u32[], f32[4,8]) parameter(0)",
+                "  %i = u32[]{:T(128)} get-tuple-element(%p), index=0",
+                "  %n = u32[]{:T(128)} constant(8)",
+                f"  ROOT %lt = pred[]{{:T(512)}} compare(%i, %n), direction={extra or 'LT'}",
+                "}"]
+
+    body = 2 * 4 * 8 * 8
+    entry = lambda *lines: "\n".join([*loop("counted"), *loop("open", "NE"), "%unused (a: f32[4,8]) -> f32[4,8] {",
+                                      "  %a = f32[4,8]{1,0} parameter(0)", "  %dot.9 = f32[4,4]{1,0} dot(%a, %a), lhs_contracting_dims={1}, rhs_contracting_dims={1}",
+                                      "}", "ENTRY %main (x: f32[4,8]) -> f32[4,8] {", *lines, "}"])
+    counted = "  %w1 = (u32[], f32[4,8]) while(%init), condition=%counted.cond, body=%counted.body"
+    known = '  %w2 = (u32[], f32[4,8]) while(%init), condition=%open.cond, body=%open.body, backend_config={"known_trip_count":{"n":"5"}}'
+    data_dependent = "  %w3 = (u32[], f32[4,8]) while(%init), condition=%open.cond, body=%open.body"
+    assert matmul_flops(entry(counted)) == 4 * body
+    assert matmul_flops(entry(known)) == 5 * body
+    assert matmul_flops(entry(data_dependent), unknown_trips=7) == 7 * body

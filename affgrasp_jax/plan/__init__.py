@@ -11,6 +11,7 @@ made before jax starts.
 from __future__ import annotations
 
 import json
+import shutil
 import signal
 import subprocess
 import sys
@@ -72,6 +73,9 @@ def run_plan(cfg: PlanConfig, out: str | Path) -> dict[str, Any]:
         if done.returncode:
             raise PlanError(_failure(done.returncode))
         report = json.loads(result_path.read_text())
+        if (Path(tmp) / "hlo").is_dir():
+            shutil.rmtree(out / "hlo", ignore_errors=True)
+            shutil.copytree(Path(tmp) / "hlo", out / "hlo")
     report["note"] = note
     (out / "plan.json").write_text(json.dumps(report, indent=2) + "\n")
     model = cfg.grpo.model or cfg.grpo.model_preset

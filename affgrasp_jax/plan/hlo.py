@@ -6,63 +6,217 @@ comparable with the trainer's matmul-only count (``train.flops``). This counts o
 prod(lhs contracting dims)``, and the ``convolution`` instructions the TPU compiler rewrites dots
 into, ``2 * prod(result dims) * input features / feature groups * window positions`` (a window
 dimension dilated as much as it is wide, XLA's encoding of a batch dimension, has one position).
-A loop body is counted once, as the cost analysis counts it; instruction names are scoped by
-computation (fused computations reuse ``param_0``...), so operand shapes are looked up per computation.
+
+Each computation counts as often as it runs, from the entry computation down its calls (fusions,
+calls, the larger branch of a conditional): a loop body times its trip count, read from the
+loop's ``known_trip_count`` (the CPU compiler's) or from its condition ``i < N`` with ``N`` a
+constant (the loops the TPU compiler writes, its windowed einsums among them, which overlap an
+all-gather or reduce-scatter with the matmul one shard at a time; the count assumes they start
+at 0). XLA's cost analysis counts every loop body once instead. A loop whose trip count the HLO
+does not hold (a ``while`` with a data-dependent stop, like the decode loop's) runs
+``unknown_trips`` times at the top level and once below it. Instruction names are scoped by
+computation (fused computations reuse ``param_0``...), so operand shapes are looked up per
+computation.
 """
 
 from __future__ import annotations
 
+import dataclasses
+import functools
 import math
 import re
 
+import numpy as np
+
+_HEADER = re.compile(r"^(ENTRY\s+)?%?([\w.\-]+)\s")
 _DEFINITION = re.compile(r"^\s+(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*\w+\[([\d,]*)\]")
 _DOT = re.compile(r"\bdot\(%?([\w.\-]+),")
 _CONTRACTING = re.compile(r"lhs_contracting_dims=\{([\d,]*)\}")
 _CONVOLUTION = re.compile(r"\bconvolution\(%?([\w.\-]+),")
-_DIM_LABELS = re.compile(r"dim_labels=(\w+)_\w+->\w+")
+_DIM_LABELS = re.compile(r"dim_labels=(\w+)_\w+->(\w+)")
 _WINDOW = re.compile(r"window=\{([^}]*)\}")
 _FEATURE_GROUPS = re.compile(r"feature_group_count=(\d+)")
+_CALLED = re.compile(r"\b(?:calls|to_apply)=%?([\w.\-]+)")
+_CALLED_LIST = re.compile(r"\bcalled_computations=\{([^}]*)\}")
+_BRANCHES = re.compile(r"\bbranch_computations=\{([^}]*)\}|\b(?:true|false)_computation=%?([\w.\-]+)")
+_WHILE = re.compile(r"\bwhile\(.*\bcondition=%?([\w.\-]+),\s*body=%?([\w.\-]+)")
+_KNOWN_TRIPS = re.compile(r'"known_trip_count":\{"n":"(\d+)"\}')
+# the scalar integer instructions a loop counter is made of: constants, tuple elements, copies, adds, the bound's compare
+_SCALAR = re.compile(r"^\s+(ROOT\s+)?%?([\w.\-]+)\s*=\s*(?:[su]\d+|pred)\[\]\S*\s+([\w\-]+)\(([^)]*)\)(.*)")
+_TUPLE = re.compile(r"^\s+ROOT\s+%?[\w.\-]+\s*=\s*\(.*\)\s+tuple\(([^)]*)\)")
+_COMMENT = re.compile(r"/\*.*?\*/")
+
+
+@dataclasses.dataclass
+class _Computation:
+    """One computation's own matmul FLOPs, what it calls, and the scalar integer instructions that make a
+    loop counter (to read a loop's trip count off its condition and body)."""
+
+    flops: float = 0.0
+    calls: list[str] = dataclasses.field(default_factory=list)
+    loops: list[tuple[str, str, int | None]] = dataclasses.field(default_factory=list)  # body, condition, known trips
+    branches: list[list[str]] = dataclasses.field(default_factory=list)
+    scalars: dict[str, tuple[str, list[str], str]] = dataclasses.field(default_factory=dict)  # name: op, operands, rest
+    root: str = ""  # the root scalar's name (a condition's compare)
+    root_tuple: list[str] = dataclasses.field(default_factory=list)
+
+    def source(self, name: str) -> str:
+        """``name`` through copies and converts: the instruction it is a copy of."""
+        while name in self.scalars and self.scalars[name][0] in ("copy", "convert", "bitcast") and self.scalars[name][1]:
+            name = self.scalars[name][1][0]
+        return name
+
+    def constant(self, name: str) -> int | None:
+        op, operands, _ = self.scalars.get(self.source(name), ("", [], ""))
+        return int(operands[0]) if op == "constant" and operands and operands[0].lstrip("-").isdigit() else None
+
+    def tuple_index(self, name: str) -> int | None:
+        op, _, rest = self.scalars.get(self.source(name), ("", [], ""))
+        found = re.search(r"index=(\d+)", rest) if op == "get-tuple-element" else None
+        return int(found.group(1)) if found else None
+
+    def bound(self) -> tuple[int, int] | None:
+        """``(k, N)`` of a root ``i < N``: the counter is tuple element ``k``, ``N`` a constant."""
+        op, operands, rest = self.scalars.get(self.root, ("", [], ""))
+        if op != "compare" or "direction=LT" not in rest or len(operands) != 2:
+            return None
+        index, limit = self.tuple_index(operands[0]), self.constant(operands[1])
+        return None if index is None or limit is None else (index, limit)
+
+    def step(self, index: int) -> int | None:
+        """The constant a body adds to its tuple element ``index`` (the loop counter's step), else ``None``."""
+        if index >= len(self.root_tuple):
+            return None
+        op, operands, _ = self.scalars.get(self.source(self.root_tuple[index]), ("", [], ""))
+        if op != "add" or len(operands) != 2:
+            return None
+        for counter, step in (operands, operands[::-1]):
+            if self.tuple_index(counter) == index and self.constant(step):
+                return self.constant(step)
+        return None
 
 
 def _dims(text: str) -> list[int]:
     return [int(d) for d in text.split(",") if d]
 
 
-def matmul_flops(hlo_text: str) -> float:
-    """FLOPs of every ``dot`` of ``hlo_text`` (``Compiled.as_text()``), each computation counted once."""
-    shapes: dict[str, list[int]] = {}
-    total = 0.0
+def _names(text: str) -> list[str]:
+    return [name.strip().lstrip("%") for name in _COMMENT.sub("", text).split(",") if name.strip()]
+
+
+def _parse(hlo_text: str) -> tuple[dict[str, _Computation], str | None]:
+    """Every computation of ``hlo_text`` by name, and the entry computation's name."""
+    computations: dict[str, _Computation] = {}
+    entry, current, shapes = None, _Computation(), {}
     for line in hlo_text.splitlines():
         if line and not line[0].isspace():  # a computation's header: its own names start
-            shapes = {}
+            header = _HEADER.match(line)
+            if header and line.rstrip().endswith("{"):
+                current, shapes = _Computation(), {}
+                computations[header.group(2)] = current
+                entry = header.group(2) if header.group(1) else entry
             continue
-        definition = _DEFINITION.match(line)
-        if definition is None:
-            continue
-        name, dims = definition.group(1), _dims(definition.group(2))
-        shapes[name] = dims
-        dot, convolution = _DOT.search(line), _CONVOLUTION.search(line)
-        if dot is not None:
-            lhs = shapes[dot.group(1)]
-            contracting = _CONTRACTING.search(line)
-            inner = math.prod(lhs[i] for i in _dims(contracting.group(1))) if contracting else 1
-        elif convolution is not None:
-            inner = _convolution_inner(line, shapes[convolution.group(1)])
-        else:
-            continue
-        total += 2.0 * math.prod(dims) * inner
-    return total
+        _read_instruction(line, current, shapes)
+    return computations, entry
 
 
-def _convolution_inner(line: str, lhs: list[int]) -> float:
-    """Multiply-adds per output element of a ``convolution``: input features per group times window positions."""
-    labels = _DIM_LABELS.search(line).group(1)
+def _read_instruction(line: str, computation: _Computation, shapes: dict[str, list[int]]) -> None:
+    """Adds one instruction line's matmul FLOPs, calls and loop-counter scalars to ``computation``."""
+    scalar = _SCALAR.match(line)
+    if scalar:
+        root, name, op, operands, rest = scalar.groups()
+        computation.scalars[name] = (op, _names(operands), rest)
+        computation.root = name if root else computation.root
+    root_tuple = _TUPLE.match(line)
+    if root_tuple:
+        computation.root_tuple = _names(root_tuple.group(1))
+    loop = _WHILE.search(line)
+    if loop:
+        trips = _KNOWN_TRIPS.search(line)
+        computation.loops.append((loop.group(2), loop.group(1), int(trips.group(1)) if trips else None))
+    else:
+        computation.calls.extend(_CALLED.findall(line))
+        for names in _CALLED_LIST.findall(line):
+            computation.calls.extend(_names(names))
+    branches = [name for listed, single in _BRANCHES.findall(line) for name in (_names(listed) if listed else [single])]
+    if branches:
+        computation.branches.append(branches)
+    definition = _DEFINITION.match(line)
+    if definition is None:
+        return
+    name, dims = definition.group(1), _dims(definition.group(2))
+    shapes[name] = dims
+    dot, convolution = _DOT.search(line), _CONVOLUTION.search(line)
+    if dot is not None:
+        lhs = shapes[dot.group(1)]
+        contracting = _CONTRACTING.search(line)
+        inner = math.prod(lhs[i] for i in _dims(contracting.group(1))) if contracting else 1
+    elif convolution is not None:
+        computation.flops += _convolution_flops(line, shapes[convolution.group(1)], dims)
+        return
+    else:
+        return
+    computation.flops += 2.0 * math.prod(dims) * inner
+
+
+def loop_trips(computations: dict[str, _Computation], body: str, condition: str) -> int | None:
+    """Trips of a loop whose condition is ``i < N`` and whose body adds a constant step to ``i`` (from 0)."""
+    bound = computations[condition].bound() if condition in computations else None
+    if bound is None or body not in computations:
+        return None
+    step = computations[body].step(bound[0])
+    return -(-bound[1] // step) if step and step > 0 else None
+
+
+def matmul_flops(hlo_text: str, unknown_trips: int = 1) -> float:
+    """FLOPs of every matmul of ``hlo_text`` (``Compiled.as_text()``) over one run of the program:
+    loop bodies times their trip counts, a top-level loop of unknown trips ``unknown_trips`` times."""
+    computations, entry = _parse(hlo_text)
+
+    @functools.lru_cache(maxsize=None)
+    def total(name: str, top: bool) -> float:
+        computation = computations.get(name)
+        if computation is None:
+            return 0.0
+        flops = computation.flops + sum(total(callee, False) for callee in computation.calls)
+        for body, condition, trips in computation.loops:
+            if trips is None:
+                trips = loop_trips(computations, body, condition)
+            flops += (trips if trips is not None else unknown_trips if top else 1) * total(body, False)
+        for branches in computation.branches:
+            flops += max(total(branch, False) for branch in branches)
+        return flops
+
+    if entry is None:  # text without an entry computation: every computation once
+        return sum(c.flops for c in computations.values())
+    return total(entry, True)
+
+
+def _convolution_flops(line: str, lhs: list[int], out: list[int]) -> float:
+    """FLOPs of a ``convolution``: per group, each output element sums input features times the window
+    taps that land on input elements (not on padding or base-dilation holes), counted per window dimension."""
+    labels = _DIM_LABELS.search(line)
+    lhs_labels, out_labels = labels.group(1), labels.group(2)
     groups = _FEATURE_GROUPS.search(line)
-    inner = lhs[labels.index("f")] / (int(groups.group(1)) if groups else 1)
+    features = lhs[lhs_labels.index("f")] / (int(groups.group(1)) if groups else 1)
+    spatial = sorted(c for c in out_labels if c.isdigit())
     window = _WINDOW.search(line)
-    if window is None:
-        return inner
-    fields = dict(part.split("=", 1) for part in window.group(1).split())
-    sizes = _dims(fields.get("size", "").replace("x", ","))
-    dilations = _dims(fields.get("lhs_dilate", "").replace("x", ",")) or [1] * len(sizes)
-    return inner * math.prod(max(size // dilation, 1) for size, dilation in zip(sizes, dilations))
+    fields = dict(part.split("=", 1) for part in window.group(1).split()) if window else {}
+    per_dim = lambda key, default: ([int(v) for v in fields[key].split("x")] if key in fields else [default] * len(spatial))
+    sizes, strides = per_dim("size", 1), per_dim("stride", 1)
+    lhs_dilations, rhs_dilations = per_dim("lhs_dilate", 1), per_dim("rhs_dilate", 1)
+    pads = [int(p.split("_")[0]) for p in fields["pad"].split("x")] if "pad" in fields else [0] * len(spatial)
+    pairs = 1.0
+    for i, digit in enumerate(spatial):
+        pairs *= _window_taps(lhs[lhs_labels.index(digit)], out[out_labels.index(digit)], sizes[i], strides[i], pads[i],
+                              lhs_dilations[i], rhs_dilations[i])
+    others = math.prod(n for label, n in zip(out_labels, out) if not label.isdigit())
+    return 2.0 * others * pairs * features
+
+
+@functools.lru_cache(maxsize=4096)
+def _window_taps(length: int, outputs: int, size: int, stride: int, pad: int, lhs_dilation: int, rhs_dilation: int) -> int:
+    """(output position, window tap) pairs of one window dimension that read an input element: the input
+    of ``length`` elements dilated by ``lhs_dilation`` (holes between them) and padded by ``pad`` below."""
+    positions = np.arange(outputs)[:, None] * stride + np.arange(size)[None, :] * rhs_dilation - pad
+    return int(((positions >= 0) & (positions <= (length - 1) * lhs_dilation) & (positions % lhs_dilation == 0)).sum())

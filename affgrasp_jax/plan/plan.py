@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import dataclasses
+import gzip
 import logging
+from pathlib import Path
 from typing import Any, Sequence
 
 import numpy as np
@@ -16,8 +18,9 @@ from affgrasp_jax.plan.report import iteration_report, program_figures
 log = logging.getLogger(__name__)
 
 
-def make_plan(cfg: PlanConfig, devices: Sequence[Any], compiler: str) -> dict[str, Any]:
-    """The plan of ``cfg`` compiled for ``devices`` (the slice's, or fake CPU ones) with ``compiler``."""
+def make_plan(cfg: PlanConfig, devices: Sequence[Any], compiler: str, hlo_dir: Path | None = None) -> dict[str, Any]:
+    """The plan of ``cfg`` compiled for ``devices`` (the slice's, or fake CPU ones) with ``compiler``;
+    each compiled program's optimised HLO text goes to ``hlo_dir`` as ``NAME.hlo.gz`` when given."""
     check_plan(cfg)
     topology, grpo = parse_topology(cfg.topology), cfg.grpo
     tokens, bucket = prompt_length(grpo, cfg.text_tokens)
@@ -25,6 +28,10 @@ def make_plan(cfg: PlanConfig, devices: Sequence[Any], compiler: str) -> dict[st
     policy, programs = compile_iteration(grpo, devices, cfg.text_tokens)
     for p in programs:
         log.info("compiled %s in %.1f s (%.1f CPU s)", p.name, p.compile_s, p.compile_cpu_s)
+        if hlo_dir is not None and p.executable is not None:
+            hlo_dir.mkdir(parents=True, exist_ok=True)
+            with gzip.open(hlo_dir / f"{p.name}.hlo.gz", "wt") as f:
+                f.write(p.executable.as_text())
     report = iteration_report(grpo, policy, programs, topology, compiler, cfg.margin, tokens, patches)
     mesh = plan_mesh(grpo, devices)
     report.update(mesh=dict(mesh.shape), prompt_tokens=tokens, prompt_bucket=bucket, image_patches=patches,

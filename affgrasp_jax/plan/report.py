@@ -9,13 +9,15 @@ rollout, the decode cache buffer (kept by the engine between iterations) during 
 fits when that total leaves ``margin`` of the chip's HBM free.
 
 Time is a roofline per program and device: ``max(FLOPs / peak FLOP/s, bytes accessed / HBM
-bandwidth)`` from XLA's cost analysis, times the loop repeats (XLA counts a loop body once: the
-decode loop runs once per new token, the update's scan once per micro-batch; scaling the whole
-program also scales the little outside the loop). Collectives over the interconnect, host work
-(prompt encoding, rewards) and early stops of the decode loop are not modelled. MFU divides the
-trainer's matmul FLOP count (``train.flops.grpo_iteration_flops``, what ``affgrasp train grpo``
-reports) by that time and the slice's peak; the programs' own matmul FLOPs (``hlo.matmul_flops``,
-summed over the devices) check that count.
+bandwidth)``. Bytes and FLOPs are XLA's cost analysis times the loop repeats (XLA counts a loop
+body once: the decode loop runs once per new token, the update's scan once per micro-batch;
+scaling the whole program also scales the little outside the loop); the FLOPs are at least the
+programs' own matmul FLOPs (``hlo.matmul_flops``, which counts every loop's trips, the windowed
+einsums' too: XLA's count misses all but one trip of those, and so do its bytes, which nothing
+here corrects). Collectives over the interconnect, host work (prompt encoding, rewards) and early
+stops of the decode loop are not modelled. MFU divides the trainer's matmul FLOP count
+(``train.flops.grpo_iteration_flops``, what ``affgrasp train grpo`` reports) by that time and the
+slice's peak; the programs' matmul FLOPs, summed over the devices, check that count.
 """
 
 from __future__ import annotations
@@ -85,7 +87,8 @@ def program_figures(program: Compiled, resident_bytes: int, topology: Topology, 
     chip = topology.chip
     cost = _cost(program.executable)
     flops, accessed = cost["flops"] * program.repeats, cost["bytes_accessed"] * program.repeats
-    compute_s = flops / chip.peak_flops if chip.peak_flops else None
+    matmuls = matmul_flops(program.executable.as_text(), program.repeats)
+    compute_s = max(flops, matmuls) / chip.peak_flops if chip.peak_flops else None
     memory_s = accessed / chip.hbm_bandwidth if chip.hbm_bandwidth else None
     times = [t for t in (compute_s, memory_s) if t is not None]
     return {
@@ -94,7 +97,7 @@ def program_figures(program: Compiled, resident_bytes: int, topology: Topology, 
         **{f"{name}_bytes": value for name, value in figures.items()},
         "peak_bytes": peak, "resident_bytes": resident_bytes, "total_bytes": total,
         "fits": (total <= (1 - margin) * chip.hbm_bytes) if chip.hbm_bytes else None,
-        "flops": flops, "matmul_flops": matmul_flops(program.executable.as_text()) * program.repeats,
+        "flops": flops, "matmul_flops": matmuls,
         "bytes_accessed": accessed,
         "compute_s": compute_s, "memory_s": memory_s, "time_s": max(times) if times else None,
         "bound": None if len(times) < 2 else ("compute" if compute_s >= memory_s else "memory"),

@@ -1,6 +1,7 @@
 """``python -m affgrasp_jax.plan.worker CONFIG OUT COMPILER``: one plan, in a process started with ``devices.compile_env``.
 
-``CONFIG`` is a ``PlanConfig`` file, ``OUT`` the JSON report to write, ``COMPILER`` ``tpu`` or ``cpu``.
+``CONFIG`` is a ``PlanConfig`` file, ``OUT`` the JSON report to write (the programs' HLO text goes to
+``hlo/`` beside it), ``COMPILER`` ``tpu`` or ``cpu``.
 """
 
 from __future__ import annotations
@@ -23,7 +24,7 @@ def main(argv: list[str]) -> int:
     logging.getLogger("affgrasp_jax.models").setLevel(logging.WARNING)  # the rollout's per-program compile lines
     config_path, out, compiler = argv
     cfg = C.resolve(PlanConfig, file=config_path)
-    report = make_plan(cfg, plan_devices(parse_topology(cfg.topology), compiler), compiler)
+    report = make_plan(cfg, plan_devices(parse_topology(cfg.topology), compiler), compiler, Path(out).parent / "hlo")
     Path(out).write_text(json.dumps(report, indent=2) + "\n")
     return 0
 
