@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import gzip
 import json
 import re
@@ -169,6 +170,9 @@ def test_a_program_the_tpu_compiler_refuses_is_reported_as_not_fitting(compiled_
     message = ("RESOURCE_EXHAUSTED: Ran out of memory on HBM, the total memory required for HLO temporaries (167.38G) "
                "exceeds available HBM (15.75G).")
     assert required_bytes(message) == int(167.38 * 2**30) and required_bytes("no figure") is None
+    placing = ("RESOURCE_EXHAUSTED: E1000: CompileTimeHbmOom: Used 15.76G of 15.75G hbm. Program hbm requirement "
+               "13.66G: global 49.78M scoped 2.83M HLO temp 13.61G (99.7% utilization)")
+    assert required_bytes(placing) == int(13.61 * 2**30)
     cfg, policy, programs = compiled_tiny
     refused = Compiled("update", None, cfg.grpo.update.micro_batches, 1.0, 2.0, message)
     tokens, _ = prompt_length(cfg.grpo, cfg.text_tokens)
@@ -184,6 +188,11 @@ def test_a_program_the_tpu_compiler_refuses_is_reported_as_not_fitting(compiled_
                   prompts=2, group=2, max_new_tokens=8, micro_batches=1, remat=False, lora_rank=8, train_extra="",
                   trainable_parameters=1, parameters=2)
     assert "| update | 1.0 (2.0) | - | - | 179.72 |" in to_markdown(report, "refused")
+    placing_update = dataclasses.replace(refused, refused=placing)
+    placed = iteration_report(cfg.grpo, policy, [programs["prefill"], programs["decode"], placing_update],
+                              parse_topology("v5e:1x1"), "tpu", 0.1, tokens, int(np.prod(image_grid(cfg.grpo))))
+    assert summary_lines(placed)[1] == ("update refused by the compiler: needs 13.61 GiB of temporaries per chip "
+                                        "(with its arguments it used 15.76G of the 15.75G of HBM)")
 
 
 def test_a_compile_process_that_dies_is_one_line_saying_how():
@@ -255,11 +264,13 @@ def test_matmul_flops_count_each_loop_trip():
                 "}"]
 
     body = 2 * 4 * 8 * 8
-    entry = lambda *lines: "\n".join([*loop("counted"), *loop("open", "NE"), "%unused (a: f32[4,8]) -> f32[4,8] {",
-                                      "  %a = f32[4,8]{1,0} parameter(0)", "  %dot.9 = f32[4,4]{1,0} dot(%a, %a), lhs_contracting_dims={1}, rhs_contracting_dims={1}",
-                                      "}", "ENTRY %main (x: f32[4,8]) -> f32[4,8] {", *lines, "}"])
+    unused = ["%unused (a: f32[4,8]) -> f32[4,4] {", "  %a = f32[4,8]{1,0} parameter(0)",
+              "  %dot.9 = f32[4,4]{1,0} dot(%a, %a), lhs_contracting_dims={1}, rhs_contracting_dims={1}", "}"]
+    entry = lambda *lines: "\n".join([*loop("counted"), *loop("open", "NE"), *unused,
+                                      "ENTRY %main (x: f32[4,8]) -> f32[4,8] {", *lines, "}"])
     counted = "  %w1 = (u32[], f32[4,8]) while(%init), condition=%counted.cond, body=%counted.body"
-    known = '  %w2 = (u32[], f32[4,8]) while(%init), condition=%open.cond, body=%open.body, backend_config={"known_trip_count":{"n":"5"}}'
+    known = ('  %w2 = (u32[], f32[4,8]) while(%init), condition=%open.cond, body=%open.body, '
+             'backend_config={"known_trip_count":{"n":"5"}}')
     data_dependent = "  %w3 = (u32[], f32[4,8]) while(%init), condition=%open.cond, body=%open.body"
     assert matmul_flops(entry(counted)) == 4 * body
     assert matmul_flops(entry(known)) == 5 * body

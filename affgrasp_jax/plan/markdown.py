@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import re
 from typing import Any
 
 COMPILERS = {
@@ -45,10 +46,17 @@ def _scaled(value: float | None, unit: float) -> str:
 
 
 def refusal_lines(report: dict[str, Any]) -> list[str]:
-    """One line per program the compiler refused: what it said the program needs."""
-    return [f"{r['program']} refused by the compiler: " + (
-        f"needs {r['temp_bytes'] / 2**30:,.2f} GiB of temporaries per chip" if r["temp_bytes"] else r["refused"])
-        for r in report["programs"] if r.get("refused")]
+    """One line per program the compiler refused: what it said the program needs (and, where it ran out
+    while placing the buffers, the HBM it had used of the chip's)."""
+    lines = []
+    for r in (r for r in report["programs"] if r.get("refused")):
+        if not r["temp_bytes"]:
+            lines.append(f"{r['program']} refused by the compiler: {r['refused']}")
+            continue
+        used = re.search(r"\bUsed ([\d.]+[KMGT]) of ([\d.]+[KMGT]) hbm", r["refused"])
+        lines.append(f"{r['program']} refused by the compiler: needs {r['temp_bytes'] / 2**30:,.2f} GiB of temporaries per chip"
+                     + (f" (with its arguments it used {used.group(1)} of the {used.group(2)} of HBM)" if used else ""))
+    return lines
 
 
 def summary_lines(report: dict[str, Any]) -> list[str]:

@@ -52,9 +52,11 @@ def _cost(executable: Any) -> dict[str, float]:
 
 
 def required_bytes(refused: str) -> int | None:
-    """The bytes the TPU compiler's out-of-memory message says a program needs (``... required for HLO
-    temporaries (167.38G) exceeds available HBM (15.75G)``: the first figure), ``None`` without one."""
-    found = re.search(r"required[^(]*\(([\d.]+)([KMGT]?)\)", refused)
+    """The temporaries the TPU compiler's out-of-memory message says a program needs (``... required for
+    HLO temporaries (167.38G) exceeds available HBM (15.75G)``, or, where it ran out while placing them,
+    ``Program hbm requirement 13.66G: ... HLO temp 13.61G``), ``None`` without one."""
+    found = (re.search(r"required[^(]*\(([\d.]+)([KMGT]?)\)", refused)
+             or re.search(r"\bHLO temp ([\d.]+)([KMGT]?)\b", refused))
     if not found:
         return None
     return int(float(found.group(1)) * 1024 ** "_KMGT".index(found.group(2) or "_"))
