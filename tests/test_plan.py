@@ -275,3 +275,5 @@ def test_matmul_flops_count_each_loop_trip():
     assert matmul_flops(entry(counted)) == 4 * body
     assert matmul_flops(entry(known)) == 5 * body
     assert matmul_flops(entry(data_dependent), unknown_trips=7) == 7 * body
+    with pytest.raises(ValueError, match="no ENTRY computation"):
+        matmul_flops("\n".join(unused))

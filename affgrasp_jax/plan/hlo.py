@@ -4,8 +4,9 @@ XLA's cost analysis counts every operation (elementwise, reductions, the softmax
 comparable with the trainer's matmul-only count (``train.flops``). This counts only the matmuls,
 2 FLOPs per multiply-add: ``dot`` instructions (the CPU compiler's), ``2 * prod(result dims) *
 prod(lhs contracting dims)``, and the ``convolution`` instructions the TPU compiler rewrites dots
-into, ``2 * prod(result dims) * input features / feature groups * window positions`` (a window
-dimension dilated as much as it is wide, XLA's encoding of a batch dimension, has one position).
+into: per output element, the input features of its group times the window taps that read an
+input element (XLA encodes batch dimensions and outer products as windows over a dilated or
+padded input, whose holes and padding read nothing).
 
 Each computation counts as often as it runs, from the entry computation down its calls (fusions,
 calls, the larger branch of a conditional): a loop body times its trip count, read from the
@@ -148,18 +149,14 @@ def _read_instruction(line: str, computation: _Computation, shapes: dict[str, li
     shapes[name] = dims
     dot, convolution = _DOT.search(line), _CONVOLUTION.search(line)
     if dot is not None:
-        lhs = shapes[dot.group(1)]
         contracting = _CONTRACTING.search(line)
-        inner = math.prod(lhs[i] for i in _dims(contracting.group(1))) if contracting else 1
+        inner = math.prod(shapes[dot.group(1)][i] for i in _dims(contracting.group(1))) if contracting else 1
+        computation.flops += 2.0 * math.prod(dims) * inner
     elif convolution is not None:
         computation.flops += _convolution_flops(line, shapes[convolution.group(1)], dims)
-        return
-    else:
-        return
-    computation.flops += 2.0 * math.prod(dims) * inner
 
 
-def loop_trips(computations: dict[str, _Computation], body: str, condition: str) -> int | None:
+def _loop_trips(computations: dict[str, _Computation], body: str, condition: str) -> int | None:
     """Trips of a loop whose condition is ``i < N`` and whose body adds a constant step to ``i`` (from 0)."""
     bound = computations[condition].bound() if condition in computations else None
     if bound is None or body not in computations:
@@ -181,14 +178,14 @@ def matmul_flops(hlo_text: str, unknown_trips: int = 1) -> float:
         flops = computation.flops + sum(total(callee, False) for callee in computation.calls)
         for body, condition, trips in computation.loops:
             if trips is None:
-                trips = loop_trips(computations, body, condition)
+                trips = _loop_trips(computations, body, condition)
             flops += (trips if trips is not None else unknown_trips if top else 1) * total(body, False)
         for branches in computation.branches:
             flops += max(total(branch, False) for branch in branches)
         return flops
 
-    if entry is None:  # text without an entry computation: every computation once
-        return sum(c.flops for c in computations.values())
+    if entry is None:
+        raise ValueError("the HLO text has no ENTRY computation: it is not a compiled program's")
     return total(entry, True)
 
 
