@@ -101,7 +101,7 @@ def test_planned_matmul_flops_match_the_trainer_count(compiled_tiny):
     tokens, bucket = prompt_length(cfg.grpo, cfg.text_tokens)
     assert tokens == bucket == 32
     counted = iteration_flops(cfg.grpo, policy, tokens, int(np.prod(image_grid(cfg.grpo))))
-    flops = {name: matmul_flops(p.executable.as_text()) * p.repeats for name, p in programs.items()}
+    flops = {name: matmul_flops(p.hlo, p.repeats) for name, p in programs.items()}
     assert flops["prefill"] + flops["decode"] == pytest.approx(counted["rollout"], rel=0.1)
     assert flops["update"] == pytest.approx(counted["update"], rel=0.1)
     report = iteration_report(cfg.grpo, policy, list(programs.values()), parse_topology("v5e:1x1"), "cpu", 0.1,

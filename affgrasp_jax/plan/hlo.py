@@ -92,8 +92,9 @@ class _Computation:
         if op != "add" or len(operands) != 2:
             return None
         for counter, step in (operands, operands[::-1]):
-            if self.tuple_index(counter) == index and self.constant(step):
-                return self.constant(step)
+            value = self.constant(step)
+            if value and self.tuple_index(counter) == index:
+                return value
         return None
 
 
@@ -166,7 +167,7 @@ def _loop_trips(computations: dict[str, _Computation], body: str, condition: str
 
 
 def matmul_flops(hlo_text: str, unknown_trips: int = 1) -> float:
-    """FLOPs of every matmul of ``hlo_text`` (``Compiled.as_text()``) over one run of the program:
+    """FLOPs of every matmul of ``hlo_text`` (``jax.stages.Compiled.as_text()``) over one run of the program:
     loop bodies times their trip counts, a top-level loop of unknown trips ``unknown_trips`` times."""
     computations, entry = _parse(hlo_text)
 

@@ -31,7 +31,7 @@ def make_plan(cfg: PlanConfig, devices: Sequence[Any], compiler: str, hlo_dir: P
         if hlo_dir is not None and p.executable is not None:
             hlo_dir.mkdir(parents=True, exist_ok=True)
             with gzip.open(hlo_dir / f"{p.name}.hlo.gz", "wt") as f:
-                f.write(p.executable.as_text())
+                f.write(p.hlo)
     report = iteration_report(grpo, policy, programs, topology, compiler, cfg.margin, tokens, patches)
     mesh = plan_mesh(grpo, devices)
     report.update(mesh=dict(mesh.shape), prompt_tokens=tokens, prompt_bucket=bucket, image_patches=patches,

@@ -17,6 +17,7 @@ long, the worst case the compiled shapes are built for). Three programs are comp
 from __future__ import annotations
 
 import dataclasses
+import functools
 import time
 from typing import Any, Sequence
 
@@ -53,6 +54,11 @@ class Compiled:
     compile_s: float
     compile_cpu_s: float
     refused: str = ""
+
+    @functools.cached_property
+    def hlo(self) -> str:
+        """The optimised HLO text of ``executable`` (printed once: the report counts it, the plan saves it)."""
+        return self.executable.as_text()
 
 
 @dataclasses.dataclass

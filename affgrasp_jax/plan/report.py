@@ -13,8 +13,9 @@ bandwidth)``. Bytes and FLOPs are XLA's cost analysis times the loop repeats (XL
 body once: the decode loop runs once per new token, the update's scan once per micro-batch;
 scaling the whole program also scales the little outside the loop); the FLOPs are at least the
 programs' own matmul FLOPs (``hlo.matmul_flops``, which counts every loop's trips, the windowed
-einsums' too: XLA's count misses all but one trip of those, and so do its bytes, which nothing
-here corrects). Collectives over the interconnect, host work (prompt encoding, rewards) and early
+einsums' too: XLA's count misses all but one trip of those). XLA's bytes count those loop
+bodies once as well; on the program measured in docs/plan.md they came out no smaller than with
+the windowed einsums turned off, and nothing here corrects them. Collectives over the interconnect, host work (prompt encoding, rewards) and early
 stops of the decode loop are not modelled. MFU divides the trainer's matmul FLOP count
 (``train.flops.grpo_iteration_flops``, what ``affgrasp train grpo`` reports) by that time and the
 slice's peak; the programs' matmul FLOPs, summed over the devices, check that count.
@@ -89,7 +90,7 @@ def program_figures(program: Compiled, resident_bytes: int, topology: Topology, 
     chip = topology.chip
     cost = _cost(program.executable)
     flops, accessed = cost["flops"] * program.repeats, cost["bytes_accessed"] * program.repeats
-    matmuls = matmul_flops(program.executable.as_text(), program.repeats)
+    matmuls = matmul_flops(program.hlo, program.repeats)
     compute_s = max(flops, matmuls) / chip.peak_flops if chip.peak_flops else None
     memory_s = accessed / chip.hbm_bandwidth if chip.hbm_bandwidth else None
     times = [t for t in (compute_s, memory_s) if t is not None]
