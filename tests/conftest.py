@@ -10,6 +10,13 @@ from typing import Callable
 
 import pytest
 
+# The suite's programs are tiny: compiling them costs far more than running them, and XLA's CPU
+# compile time is mostly LLVM's optimisation and the fusion emitters. Set before jax starts (a
+# backend reads XLA_FLAGS once), inherited by the suite's subprocesses; flags the user set come
+# after, so they win.
+FAST_COMPILE_FLAGS = "--xla_backend_optimization_level=0 --xla_cpu_use_fusion_emitters=false"
+os.environ["XLA_FLAGS"] = f"{FAST_COMPILE_FLAGS} {os.environ.get('XLA_FLAGS', '')}".strip()
+
 
 @pytest.fixture(scope="session")
 def synth_root(tmp_path_factory) -> Path:
@@ -33,7 +40,8 @@ def on_fake_devices(tmp_path) -> Callable[..., list[str]]:
     def run(script: str, tag: str, *args: str) -> list[str]:
         path = tmp_path / "on_fake_devices.py"
         path.write_text(script)
-        env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=8", JAX_PLATFORMS="cpu")
+        env = dict(os.environ, XLA_FLAGS=f"{os.environ['XLA_FLAGS']} --xla_force_host_platform_device_count=8",
+                   JAX_PLATFORMS="cpu")
         result = subprocess.run([sys.executable, str(path), *args], env=env, capture_output=True, text=True,
                                 timeout=600)
         assert result.returncode == 0, result.stdout[-3000:] + result.stderr[-3000:]

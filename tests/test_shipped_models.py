@@ -17,7 +17,6 @@ from affgrasp_jax.cli import main
 from affgrasp_jax.config import PromptConfig, SynthConfig
 from affgrasp_jax.data.ragnet import open_subset
 from affgrasp_jax.data.synthetic import generate
-from affgrasp_jax.demo import DemoConfig
 from affgrasp_jax.demo.summary import MODEL_ROWS, mean_giou, parse_rate
 from affgrasp_jax.eval.evaluate import EvalConfig, run_eval
 from affgrasp_jax.eval.quickstart import box_baseline
@@ -99,15 +98,16 @@ def test_the_shipped_sam2_beats_filling_the_prompt_box(unseen_root):
 
 @needs("qwen-sft", "qwen-grpo", "sam2-base", "sam2")
 def test_the_quick_demo_runs_end_to_end_on_the_shipped_models(tmp_path, capsys):
-    """``affgrasp demo --quick`` as a new user runs it, on fewer samples: the shipped models answer in
-    the format, the trained rows beat the random base, GRPO steps run and the summary is printed."""
+    """``affgrasp demo --quick`` as a new user runs it, on fewer samples and GRPO steps: the shipped
+    models answer in the format, the trained rows beat the random base, GRPO steps run and the
+    summary is printed."""
     out = tmp_path / "demo"
-    assert main(["demo", "--quick", "--out", str(out), "eval_limit=16", "grasp_scenes=2"]) == 0
+    assert main(["demo", "--quick", "--out", str(out), "eval_limit=16", "grasp_scenes=2", "grpo_check_steps=2"]) == 0
     report = json.loads((out / "report.json").read_text())
     for stage, name in (("sft", "qwen-sft"), ("grpo", "qwen-grpo"), ("sam_base", "sam2-base"), ("sam", "sam2")):
         assert report["models"][stage] == str(shipped.shipped_folder(name))
     check = report["models"]["runs"]["grpo_check"]
-    assert check["step"] == C.preset(DemoConfig, "quick").grpo_check_steps and not check["stopped"]
+    assert check["step"] == 2 and not check["stopped"]
     ablation = report["ablation"]
     base = mean_giou(ablation[MODEL_ROWS[0]])
     for row in MODEL_ROWS[1:]:

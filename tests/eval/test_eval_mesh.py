@@ -22,7 +22,7 @@ from tiny_segmenter import write_tiny_qwen, write_tiny_sam  # noqa: E402
 SCRIPT = textwrap.dedent(
     """
     import os
-    os.environ["XLA_FLAGS"] = "--xla_force_host_platform_device_count=4"
+    os.environ["XLA_FLAGS"] = os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4"
     import contextlib, io, json, sys
     import jax
     from affgrasp_jax import segmentation

@@ -31,7 +31,6 @@ def test_two_processes_score_every_sample_once_and_report_as_one(synth_root, tmp
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
     argv = ["-m", "affgrasp_jax.cli", "eval", "--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
             "--mode", "mean_box", "--data-root", str(root), "--subsets", ",".join(SUBSETS), "--batch-size", "2",
             "--out", str(tmp_path / "two")]

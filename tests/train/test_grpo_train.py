@@ -230,7 +230,6 @@ def test_two_processes_hold_the_parameters_of_one(trainer, uninterrupted, tmp_pa
     script = tmp_path / "run.py"
     script.write_text(DISTRIBUTED_RUN.format(start=start, mesh="data=2", processes=2))
     env = dict(os.environ, JAX_PLATFORMS="cpu")
-    env.pop("XLA_FLAGS", None)
     procs = [subprocess.Popen([sys.executable, str(script), str(tmp_path / "run"), trainer.cfg.data_root, str(i)],
                               env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for i in range(2)]
     outputs = [p.communicate(timeout=600) for p in procs]
