@@ -110,6 +110,30 @@ def test_planned_matmul_flops_match_the_trainer_count(compiled_tiny):
     assert report["fits"] and report["mfu"] > 0 and report["iteration_s"] > 0
 
 
+def test_search_compiles_each_other_setting_and_names_the_fastest_that_fits(compiled_tiny):
+    """Sized for one v5e chip (CPU-compiled programs, the chip's HBM and peaks): the base plan's own
+    setting is not compiled again, every other micro-batch count and remat setting is."""
+    from affgrasp_jax.plan.markdown import search_table
+    from affgrasp_jax.plan.plan import search
+
+    cfg, policy, programs = compiled_tiny
+    cfg = dataclasses.replace(cfg, topology="v5e:1x1", search_micro_batches=(1, 2))
+    tokens, _ = prompt_length(cfg.grpo, cfg.text_tokens)
+    base = iteration_report(cfg.grpo, policy, list(programs.values()), parse_topology(cfg.topology), "cpu", cfg.margin,
+                            tokens, int(np.prod(image_grid(cfg.grpo))))
+    base.update(micro_batches=cfg.grpo.update.micro_batches, remat=cfg.grpo.remat)
+    found = search(cfg, jax.devices()[:1], base)
+    trials = {(t["micro_batches"], t["remat"]): t for t in found["trials"]}
+    assert set(trials) == {(1, False), (2, False), (1, True), (2, True)} and (1, False) == (
+        cfg.grpo.update.micro_batches, cfg.grpo.remat)
+    assert trials[1, False]["update"] is next(r for r in base["programs"] if r["program"] == "update")
+    assert all(t["update"]["program"] == "update" and t["update"]["compile_s"] > 0 and t["fits"] for t in trials.values())
+    assert trials[2, False]["update"]["repeats"] == 2 != trials[1, True]["update"]["repeats"]
+    fastest = min(found["trials"], key=lambda t: t["iteration_s"])
+    assert found["best"] == {k: fastest[k] for k in ("micro_batches", "remat", "iteration_s")}
+    assert len(search_table({"search": found})) == 2 + 4
+
+
 def test_decode_repeats_once_per_new_token(compiled_tiny):
     cfg, _, programs = compiled_tiny
     assert programs["decode"].repeats == cfg.grpo.sampler.max_new_tokens - 1

@@ -80,14 +80,14 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
 
 
 def search_table(report: dict[str, Any]) -> list[str]:
-    """The search's trials: micro-batches, remat, the update's memory and the iteration time."""
-    lines = ["| micro_batches | remat | update total GB | fits | update roofline ms | iteration s |",
-             "|---:|---|---:|---|---:|---:|"]
+    """The search's trials: micro-batches, remat, the update's memory, compile time and the iteration time."""
+    lines = ["| micro_batches | remat | update total GB | fits | update roofline ms | iteration s | update compile s |",
+             "|---:|---|---:|---|---:|---:|---:|"]
     for t in report["search"]["trials"]:
         u = t["update"]
         seconds = "-" if t["iteration_s"] is None else f"{t['iteration_s']:.2f}"
         lines.append(f"| {t['micro_batches']} | {str(t['remat']).lower()} | {_gb(u['total_bytes'])} | {_fits(t['fits'])} | "
-                     f"{_ms(u['time_s'])} | {seconds} |")
+                     f"{_ms(u['time_s'])} | {seconds} | {u['compile_s']:.1f} |")
     return lines
 
 

@@ -53,26 +53,32 @@ def _count(state: Any) -> int:
 def search(cfg: PlanConfig, devices: Sequence[Any], base: dict[str, Any]) -> dict[str, Any]:
     """The update step compiled for every micro-batch count and ``remat`` setting; the fastest that fits.
 
-    The rollout's programs do not depend on either setting, so their figures are the base plan's.
+    The rollout's programs do not depend on either setting, so their figures are the base plan's; so
+    are the update's for the base plan's own setting (at real sizes each update compile is minutes).
     """
     topology, grpo = parse_topology(cfg.topology), cfg.grpo
     rollout = [r for r in base["programs"] if r["program"] != "update"]
+    base_update = next(r for r in base["programs"] if r["program"] == "update")
     cache = base["state_bytes"]["decode_cache"]
     counts = cfg.search_micro_batches or tuple(m for m in range(1, grpo.prompts_per_step + 1) if grpo.prompts_per_step % m == 0)
     trials = []
     for remat in (False, True):
         for micro_batches in counts:
-            trial = dataclasses.replace(grpo, remat=remat, update=dataclasses.replace(grpo.update, micro_batches=micro_batches))
-            mesh = plan_mesh(trial, devices)
-            program = update_program(trial, mesh, abstract_policy(trial, mesh), cfg.text_tokens)
-            row = program_figures(program, cache, topology, cfg.margin)
+            if (micro_batches, remat) == (base["micro_batches"], base["remat"]):
+                row = base_update
+            else:
+                trial = dataclasses.replace(grpo, remat=remat,
+                                            update=dataclasses.replace(grpo.update, micro_batches=micro_batches))
+                mesh = plan_mesh(trial, devices)
+                row = program_figures(update_program(trial, mesh, abstract_policy(trial, mesh), cfg.text_tokens),
+                                      cache, topology, cfg.margin)
             fits = None if row["fits"] is None else row["fits"] and all(r["fits"] for r in rollout)
             times = [row["time_s"], *(r["time_s"] for r in rollout)]
             seconds = None if None in times else sum(times)
             trials.append({"micro_batches": micro_batches, "remat": remat, "update": row, "fits": fits, "iteration_s": seconds})
-            log.info("search: micro_batches=%d remat=%s: update %s GB per device, fits %s, compiled in %.1f s",
+            log.info("search: micro_batches=%d remat=%s: update %s GB per device, fits %s, compiled in %.1f s%s",
                      micro_batches, remat, "?" if row["total_bytes"] is None else f"{row['total_bytes'] / 1e9:.2f}", fits,
-                     program.compile_s)
+                     row["compile_s"], " (the base plan's)" if row is base_update else "")
     fitting = [t for t in trials if t["fits"] and t["iteration_s"] is not None]
     best = min(fitting, key=lambda t: t["iteration_s"]) if fitting else None
     return {"trials": trials, "best": None if best is None else {k: best[k] for k in ("micro_batches", "remat", "iteration_s")}}
