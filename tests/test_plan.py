@@ -187,7 +187,7 @@ def test_tiny_plan_compiles_for_a_tpu_topology(tmp_path):
 def test_a_program_the_tpu_compiler_refuses_is_reported_as_not_fitting(compiled_tiny):
     """The TPU compiler refuses a program that cannot fit HBM: the plan reports it, with the memory the
     compiler says it needs, instead of failing (the others' figures stay)."""
-    from affgrasp_jax.plan.markdown import summary_lines, to_markdown
+    from affgrasp_jax.plan.markdown import search_table, summary_lines, to_markdown
     from affgrasp_jax.plan.programs import Compiled
     from affgrasp_jax.plan.report import required_bytes
 
@@ -212,6 +212,8 @@ def test_a_program_the_tpu_compiler_refuses_is_reported_as_not_fitting(compiled_
                   prompts=2, group=2, max_new_tokens=8, micro_batches=1, remat=False, lora_rank=8, train_extra="",
                   trainable_parameters=1, parameters=2)
     assert "| update | 1.0 (2.0) | - | - | 179.72 |" in to_markdown(report, "refused")
+    trial = {"micro_batches": 1, "remat": False, "update": update, "fits": False, "iteration_s": None}
+    assert search_table({"search": {"trials": [trial]}})[2] == "| 1 | false | temporaries alone 179.72 | NO | - | - | 1.0 |"
     placing_update = dataclasses.replace(refused, refused=placing)
     placed = iteration_report(cfg.grpo, policy, [programs["prefill"], programs["decode"], placing_update],
                               parse_topology("v5e:1x1"), "tpu", 0.1, tokens, int(np.prod(image_grid(cfg.grpo))))

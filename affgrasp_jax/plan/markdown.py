@@ -86,7 +86,10 @@ def search_table(report: dict[str, Any]) -> list[str]:
     for t in report["search"]["trials"]:
         u = t["update"]
         seconds = "-" if t["iteration_s"] is None else f"{t['iteration_s']:.2f}"
-        lines.append(f"| {t['micro_batches']} | {str(t['remat']).lower()} | {_gb(u['total_bytes'])} | {_fits(t['fits'])} | "
+        total = _gb(u["total_bytes"])
+        if u["total_bytes"] is None and u.get("temp_bytes"):  # refused: the temporaries the compiler said it needs
+            total = f"temporaries alone {_gb(u['temp_bytes'])}"
+        lines.append(f"| {t['micro_batches']} | {str(t['remat']).lower()} | {total} | {_fits(t['fits'])} | "
                      f"{_ms(u['time_s'])} | {seconds} | {u['compile_s']:.1f} |")
     return lines
 
