@@ -113,7 +113,7 @@ def test_planned_matmul_flops_match_the_trainer_count(compiled_tiny):
 def test_search_compiles_each_other_setting_and_names_the_fastest_that_fits(compiled_tiny):
     """Sized for one v5e chip (CPU-compiled programs, the chip's HBM and peaks): the base plan's own
     setting is not compiled again, every other micro-batch count and remat setting is."""
-    from affgrasp_jax.plan.markdown import search_table
+    from affgrasp_jax.plan.markdown import search_line, search_table
     from affgrasp_jax.plan.plan import search
 
     cfg, policy, programs = compiled_tiny
@@ -132,6 +132,10 @@ def test_search_compiles_each_other_setting_and_names_the_fastest_that_fits(comp
     fastest = min(found["trials"], key=lambda t: t["iteration_s"])
     assert found["best"] == {k: fastest[k] for k in ("micro_batches", "remat", "iteration_s")}
     assert len(search_table({"search": found})) == 2 + 4
+    assert search_line(found).startswith("search: fastest that fits: update.micro_batches=")
+    unknown = [dict(t, fits=None) for t in found["trials"]]
+    assert search_line({"trials": unknown, "best": None}).startswith("search: fake CPU devices have no HBM")
+    assert search_line({"trials": [dict(t, fits=False) for t in unknown], "best": None}) == "search: no setting fits"
 
 
 def test_decode_repeats_once_per_new_token(compiled_tiny):

@@ -71,12 +71,20 @@ def summary_lines(report: dict[str, Any]) -> list[str]:
                      f"{report['matmul_to_trainer_flops']:.2f}x the trainer's count "
                      f"({report['trainer_flops']['total'] / 1e15:,.2f} PFLOP); all XLA operations "
                      f"{report['xla_flops'] / 1e15:,.2f} PFLOP")
-    best = report.get("search", {}).get("best")
     if "search" in report:
-        lines.append("search: " + ("no setting fits" if best is None else
-                                   f"fastest that fits: update.micro_batches={best['micro_batches']} remat="
-                                   f"{str(best['remat']).lower()}, iteration {best['iteration_s']:.2f} s"))
+        lines.append(search_line(report["search"]))
     return lines
+
+
+def search_line(found: dict[str, Any]) -> str:
+    """The search's conclusion: the fastest setting that fits, none, or no HBM to fit (fake CPU devices)."""
+    best = found["best"]
+    if best is not None:
+        return (f"search: fastest that fits: update.micro_batches={best['micro_batches']} remat="
+                f"{str(best['remat']).lower()}, iteration {best['iteration_s']:.2f} s")
+    if all(t["fits"] is None for t in found["trials"]):
+        return "search: fake CPU devices have no HBM to fit; the trials' figures are in the table"
+    return "search: no setting fits"
 
 
 def search_table(report: dict[str, Any]) -> list[str]:
