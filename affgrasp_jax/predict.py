@@ -33,7 +33,8 @@ STEM = "predict"
 @dataclasses.dataclass(frozen=True)
 class PredictConfig:
     """``affgrasp predict``: the ``image`` file, the ``instruction``, the Qwen2.5-VL checkpoint folder
-    ``model`` (with its tokenizer files), the SAM 2 one ``sam``, and how an answer becomes a mask.
+    ``model`` (with its tokenizer files) and ``adapters``, a PEFT folder of LoRA adapters loaded onto
+    it and merged (empty: none), the SAM 2 one ``sam``, and how an answer becomes a mask.
 
     To grasp the predicted part, ``depth`` (``.npy`` or a 16-bit image of the same view, raw
     units times ``grasp.depth_scale`` = metres) and ``intrinsics`` (3 x 3 K) are set together;
@@ -47,6 +48,7 @@ class PredictConfig:
     image: str = ""
     instruction: str = ""
     model: str = ""
+    adapters: str = ""
     sam: str = ""
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
     depth: str | None = None
@@ -103,7 +105,9 @@ def run_predict(cfg: PredictConfig, out: str | Path, *, segmenter: Segmenter | N
         depth, K, E = read_camera_view(cfg.depth, cfg.intrinsics, cfg.extrinsics, cfg.max_image_pixels)
         check_fits_depth(image, cfg.image, "the image", depth, cfg.depth)
         view = GraspView(image, depth, K, E, mask=None)
-    segmenter = segmenter or Segmenter.from_pretrained(cfg.model, cfg.sam, cfg.segment, local_mesh(cfg.mesh))
+    segmenter = segmenter or Segmenter.from_pretrained(
+        cfg.model, cfg.sam, cfg.segment, local_mesh(cfg.mesh), cfg.adapters
+    )
     result = segmenter.segment([image], [cfg.instruction])[0]
     grasp, candidates = None, None
     if view is not None:

@@ -149,19 +149,24 @@ class Segmenter:
         sam_folder: str | Path,
         config: SegmentConfig = SegmentConfig(),
         mesh: Mesh | None = None,
+        adapters: str | Path = "",
     ) -> "Segmenter":
         """A Qwen2.5-VL checkpoint folder (with tokenizer files) and a SAM 2 checkpoint folder; the
-        Qwen2.5-VL answers run on ``mesh`` when one is given (``QwenResponder``)."""
+        Qwen2.5-VL answers run on ``mesh`` when one is given (``QwenResponder``). ``adapters``, a PEFT
+        folder of LoRA adapters for the Qwen2.5-VL, is loaded onto it and merged."""
+        from affgrasp_jax.models.hf_checkpoint import read_adapter_config
         from affgrasp_jax.models.qwen2_5_vl.responder import QwenResponder
         from affgrasp_jax.models.sam2 import Sam2Model
         from affgrasp_jax.models.sam2.predictor import Sam2Predictor
 
-        # both folders are checked before the (large) Qwen2.5-VL weights are read
+        # the folders are checked before the (large) Qwen2.5-VL weights are read
         for name, folder in (("Qwen2.5-VL", qwen_folder), ("SAM 2", sam_folder)):
             if not (Path(folder) / "config.json").is_file():
                 raise CheckpointError(f"{name} checkpoint folder {folder} has no config.json")
+        if adapters:
+            read_adapter_config(adapters)
         return cls(
-            QwenResponder.from_pretrained(qwen_folder, config, mesh),
+            QwenResponder.from_pretrained(qwen_folder, config, mesh, adapters),
             Sam2Predictor(Sam2Model.from_pretrained(sam_folder)),
             config,
         )

@@ -37,6 +37,7 @@ def test_help_lists_every_command(capsys):
         ["data", "synth"],
         ["data", "inspect"],
         ["data", "prompts"],
+        ["data", "convert"],
         ["metrics"],
         ["quickstart"],
         ["grasp"],
@@ -84,6 +85,7 @@ def test_every_command_flag_is_a_known_config_flag():
         ("data", "inspect"): {"root", "subset"},
         ("data", "cot"): {"root", "subset", "backend"},
         ("data", "prompts"): {"root", "subset", "predictor", "sam"},
+        ("data", "convert"): {"root", "subset", "format"},
         ("metrics",): {"pred", "root", "subset", "convention"},
         ("grasp",): {
             "rgb",
@@ -121,6 +123,7 @@ def test_every_command_flag_is_a_known_config_flag():
         },
         ("eval",): {
             "model",
+            "adapters",
             "sam",
             "data_root",
             "subsets",
@@ -140,6 +143,7 @@ def test_every_command_flag_is_a_known_config_flag():
         },
         ("predict",): {
             "model",
+            "adapters",
             "sam",
             "segment_preset",
             "sam_prompt",
@@ -670,3 +674,28 @@ def test_a_refused_folder_or_a_missing_optional_dependency_is_one_line(tmp_path,
     monkeypatch.setattr(data_cli, "start", refuse)
     assert main(["data", "synth", "--preset", "tiny", "--out", str(out)]) == 2
     assert capsys.readouterr().err.strip().splitlines() == [f"affgrasp: error: {line.format(out=out)}"]
+
+
+# transformers imported where PyTorch is not installed (its finder is made to see none)
+IMPORT_WITHOUT_TORCH = """
+import importlib.util, sys
+find_spec = importlib.util.find_spec
+importlib.util.find_spec = lambda name, *a: None if name.split(".")[0] == "torch" else find_spec(name, *a)
+if sys.argv[1] == "quiet":
+    from affgrasp_jax.cli import quiet_libraries
+    quiet_libraries()
+import transformers
+"""
+
+
+def test_the_command_quiets_the_pytorch_banner_of_transformers(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "TRANSFORMERS_NO_ADVISORY_WARNINGS"}
+    script = tmp_path / "import_transformers.py"
+    script.write_text(IMPORT_WITHOUT_TORCH)
+    results = {
+        mode: subprocess.run([sys.executable, str(script), mode], env=env, capture_output=True, text=True, timeout=120)
+        for mode in ("library", "quiet")
+    }
+    assert all(r.returncode == 0 for r in results.values()), {m: r.stderr[-500:] for m, r in results.items()}
+    assert "PyTorch was not found" in results["library"].stderr  # a library user keeps the banner
+    assert "PyTorch was not found" not in results["quiet"].stderr

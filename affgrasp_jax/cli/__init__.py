@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import os
 import sys
 from typing import Callable
 
@@ -51,8 +52,20 @@ def parse(argv: list[str] | None = None) -> argparse.Namespace:
     return args
 
 
+# Library banners a JAX user of the command has no use for: transformers' advice that PyTorch is
+# missing (only its tokenizers and configs are used here). Library users keep theirs.
+QUIET_ENVIRONMENT = {"TRANSFORMERS_NO_ADVISORY_WARNINGS": "1"}
+
+
+def quiet_libraries() -> None:
+    """Silences the libraries' import-time banners (``QUIET_ENVIRONMENT``) unless the user set them."""
+    for name, value in QUIET_ENVIRONMENT.items():
+        os.environ.setdefault(name, value)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Entry point of ``affgrasp``; returns the process exit status."""
+    quiet_libraries()
     args = parse(argv)
     # force: an imported library may have configured the root logger already
     logging.basicConfig(

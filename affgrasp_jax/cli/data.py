@@ -1,4 +1,5 @@
-"""``affgrasp data synth|inspect|prompts|cot``: write the synthetic dataset, look at a subset, prompts, CoT data."""
+"""``affgrasp data synth|inspect|prompts|cot|convert``: write the synthetic dataset, look at a subset, prompts,
+CoT data, a subset as a manifest."""
 
 from __future__ import annotations
 
@@ -21,6 +22,7 @@ from affgrasp_jax.cli.common import (
 )
 from affgrasp_jax.data.config import BoxPointsConfig, InspectConfig, SynthConfig
 from affgrasp_jax.data.cot.config import CotConfig
+from affgrasp_jax.data.manifest import SUFFIXES, ConvertConfig, subset_label
 
 SYNTH_EXAMPLES = """examples:
   affgrasp data synth --out runs/synth
@@ -46,8 +48,14 @@ COT_EXAMPLES = (
 )
 
 
+CONVERT_EXAMPLES = """examples:
+  affgrasp data convert --root runs/synth --subset synth_val_seen        # runs/manifests/synth_val_seen.jsonl
+  affgrasp data convert --root /data/ragnet --subset handal_mini --format parquet --out /data/ragnet/handal_mini.parquet
+  affgrasp data inspect --root /data/ragnet --subset handal_mini.parquet  # open it as a subset"""
+
+
 def add_parser(commands: argparse._SubParsersAction) -> None:
-    """Registers ``data`` and its four commands."""
+    """Registers ``data`` and its five commands."""
     data = commands.add_parser("data", help="build, inspect and prepare datasets", formatter_class=FORMATTER)
     data_commands = data.add_subparsers(dest="data_command", metavar="DATA_COMMAND", required=True)
 
@@ -111,6 +119,18 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     add_config_args(cot, CotConfig)
     cot.set_defaults(run=run_cot)
 
+    convert = data_commands.add_parser(
+        "convert",
+        help="write a subset as a manifest (JSON lines or Parquet) that reads back as the same samples",
+        epilog=CONVERT_EXAMPLES,
+        formatter_class=FORMATTER,
+    )
+    add_data_flags(convert)
+    convert.add_argument("--format", choices=["jsonl", "parquet"], help="manifest format; sets format")
+    convert.add_argument("--out", type=Path, help="manifest file to write (default: runs/manifests/SUBSET.FORMAT)")
+    add_config_args(convert, ConvertConfig)
+    convert.set_defaults(run=run_convert)
+
 
 def run_synth(args: argparse.Namespace) -> int:
     """``affgrasp data synth``."""
@@ -130,7 +150,7 @@ def run_inspect(args: argparse.Namespace) -> int:
     from affgrasp_jax.data.inspect import class_histogram, render_grid
 
     cfg = resolve(args, InspectConfig, {"data.root": args.root, "data.subset": args.subset})
-    out = Path(args.out) if args.out else Path("runs/inspect") / cfg.data.subset
+    out = Path(args.out) if args.out else Path("runs/inspect") / subset_label(cfg.data.subset)
     start(cfg, out)
     subset = open_data(cfg.data)
     histogram = class_histogram(subset.samples)
@@ -170,7 +190,7 @@ def run_prompts(args: argparse.Namespace) -> int:
         raise C.ConfigError(f"sam (--sam) is used only with predictor sam2, not {cfg.predictor}")
     if cfg.data.batch_size < 1:
         raise C.ConfigError(f"data.batch_size must be >= 1, got {cfg.data.batch_size}")
-    out = Path(args.out) if args.out else Path("runs/prompts") / cfg.data.subset
+    out = Path(args.out) if args.out else Path("runs/prompts") / subset_label(cfg.data.subset)
     start(cfg, out)
     subset = open_data(cfg.data)
     samples: Any = subset.iter_loaded()
@@ -213,7 +233,7 @@ def run_cot(args: argparse.Namespace) -> int:
     from affgrasp_jax.data.cot.records import RECORDS
 
     cfg = resolve(args, CotConfig, {"data.root": args.root, "data.subset": args.subset, "backend": args.backend})
-    out = Path(args.out) if args.out else Path("runs/cot") / cfg.data.subset
+    out = Path(args.out) if args.out else Path("runs/cot") / subset_label(cfg.data.subset)
     start(cfg, out)
     summary = write_cot(cfg, out)
     print(
@@ -223,4 +243,22 @@ def run_cot(args: argparse.Namespace) -> int:
     )
     kept = summary["counts"]["valid"] + summary["counts"]["corrected"]
     print(f"wrote {kept} CoT records to {out / RECORDS}")
+    return 0
+
+
+def run_convert(args: argparse.Namespace) -> int:
+    """``affgrasp data convert``."""
+    from affgrasp_jax.data.manifest import check_manifest_path, write_manifest
+
+    # --out names the format by its suffix unless --format is given
+    implied = SUFFIXES.get(args.out.suffix) if args.out else None
+    flags = {"data.root": args.root, "data.subset": args.subset, "format": args.format or implied}
+    cfg = resolve(args, ConvertConfig, flags)
+    out = Path(args.out) if args.out else Path("runs/manifests") / f"{subset_label(cfg.data.subset)}.{cfg.format}"
+    check_manifest_path(out, cfg.format)
+    subset = open_data(cfg.data)
+    start(cfg, out.parent, f"{out.name}.config.yaml")
+    path = write_manifest(subset.samples, out, cfg.format)
+    report_skips(subset)
+    print(f"wrote {len(subset)} records to {path}")
     return 0

@@ -29,6 +29,7 @@ EXAMPLES = (
     "  affgrasp eval --data-root /data/ragnet --subsets handal_easy,handal_hard "
     "--model ckpt/qwen --sam ckpt/sam2 \\\n"
     "                --segment-preset visionreasoner --convention visionreasoner limit=100\n"
+    "  affgrasp eval --model ckpt/qwen --adapters runs/sft/adapters --sam ckpt/sam2 --out runs/eval_sft\n"
     "  affgrasp eval --model ckpt/qwen --sam ckpt/sam2 --sam-prompt point --out runs/eval_point   "
     "# point-only ablation\n"
     "  affgrasp eval --mode mean_box --out runs/floor_mean          # the training split's mean box, filled\n"
@@ -42,6 +43,7 @@ EXAMPLES = (
 FIELDS = {
     "model": "model",
     "sam": "sam",
+    "adapters": "adapters",
     "data_root": "data_root",
     "subsets": "subsets",
     "convention": "convention",
@@ -69,6 +71,9 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     )
     evaluate.add_argument("--model", help="Qwen2.5-VL checkpoint folder (with tokenizer files); sets model")
     evaluate.add_argument("--sam", help="SAM 2 checkpoint folder; sets sam")
+    evaluate.add_argument(
+        "--adapters", help="PEFT folder of LoRA adapters loaded onto --model and merged; sets adapters"
+    )
     evaluate.add_argument("--data-root", help="folder holding the subsets' pickles; sets data_root")
     evaluate.add_argument("--subsets", type=_names, help="comma-separated subset names; sets subsets")
     add_segment_preset(evaluate)

@@ -32,6 +32,7 @@ FIELDS = {
     "instruction": "instruction",
     "model": "model",
     "sam": "sam",
+    "adapters": "adapters",
     "sam_prompt": "segment.sam_prompt",
     "depth": "depth",
     "depth_scale": "grasp.depth_scale",
@@ -59,6 +60,9 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
     predict.add_argument("instruction", nargs="?", help="what to do with which object; sets instruction")
     predict.add_argument("--model", help="Qwen2.5-VL checkpoint folder (with tokenizer files); sets model")
     predict.add_argument("--sam", help="SAM 2 checkpoint folder; sets sam")
+    predict.add_argument(
+        "--adapters", help="PEFT folder of LoRA adapters loaded onto --model and merged; sets adapters"
+    )
     add_segment_preset(predict)
     add_sam_prompt(predict)
     grasp = predict.add_argument_group("grasping the predicted part (as affgrasp grasp)")

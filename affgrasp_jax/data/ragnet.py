@@ -62,13 +62,14 @@ class SubsetSpec:
     """Where a subset's index lives and how it is laid out.
 
     ``kind`` groups subsets for ``subset_names``: RAGNet's ``eval`` and ``train`` sets, and the
-    ``synthetic`` stand-in; ``split`` says whether it is meant for training or evaluation.
+    ``synthetic`` stand-in (``manifest`` for an opened manifest, which is not registered); ``split``
+    says whether it is meant for training or evaluation.
     """
 
     name: str
-    kind: Literal["eval", "train", "synthetic"]
+    kind: Literal["eval", "train", "synthetic", "manifest"]
     split: Literal["train", "eval"]
-    layout: Literal["list", "dict", "handal_glob"]
+    layout: Literal["list", "dict", "handal_glob", "jsonl", "parquet", "datasets"]
     file: str | None = None
 
 
@@ -242,16 +243,26 @@ def open_subset(root: str | Path, name: str, strict: bool = False, keep_empty: b
     the system cannot name, a path outside the root, a missing file) is left out and counted in
     ``subset.skips``; with ``strict`` it raises ``DataError`` instead, here and in
     ``Subset.load``. ``keep_empty`` keeps samples with an empty mask (see the module docstring).
+    A ``name`` that ends in ``.jsonl`` or ``.parquet`` or holds a ``/`` is a manifest
+    (``data.manifest``), read with the same checks.
     """
-    if name not in SUBSETS:
-        raise DataError(f"unknown subset {name!r}; known: {', '.join(SUBSETS)}")
-    spec = SUBSETS[name]
+    from affgrasp_jax.data.manifest import is_manifest, open_manifest
+
+    manifest = name not in SUBSETS and is_manifest(name)
+    if name not in SUBSETS and not manifest:
+        raise DataError(
+            f"unknown subset {name!r}; known: {', '.join(SUBSETS)}, or a manifest (a .jsonl or .parquet file, "
+            "or a path to a `datasets` folder)"
+        )
     try:
         root = resolve_path(root)
     except DataError as err:
         raise DataError(f"data root {err}") from None
     if not root.is_dir():
         raise DataError(f"data root {root} is not a directory")
+    if manifest:
+        return open_manifest(root, name, strict, keep_empty)
+    spec = SUBSETS[name]
     skips = SkipCounter(name)
     if spec.layout == "handal_glob":
         entries = _handal_entries(root)

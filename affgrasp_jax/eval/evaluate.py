@@ -25,6 +25,7 @@ from tqdm.auto import tqdm
 
 from affgrasp_jax.config import ConfigError, preset, register_preset, to_dict
 from affgrasp_jax.data.iou import IoUAccumulator, IoURecord, mask_iou
+from affgrasp_jax.data.manifest import is_manifest
 from affgrasp_jax.data.ragnet import SUBSETS, SkipReason, Subset, open_subset
 from affgrasp_jax.data.sample import INSTRUCTION_TEMPLATE, AffordanceSample, LoadedSample, instruction_of
 from affgrasp_jax.data.scoring import score_subset
@@ -64,6 +65,7 @@ class EvalConfig:
     """``affgrasp eval``: which checkpoints, on which subsets, scored how.
 
     ``model`` is a Qwen2.5-VL checkpoint folder (with tokenizer files), ``sam`` a SAM 2 one;
+    ``adapters`` a PEFT folder of LoRA adapters loaded onto ``model`` and merged (``mode=model`` only);
     ``subsets`` are names of ``data.ragnet.SUBSETS`` under ``data_root``. ``batch_size`` samples go
     to the segmenter per call; ``limit`` > 0 scores only the first ``limit`` entries of each subset.
     A sample without a question or instruction is asked ``instruction_template`` with ``{object}``
@@ -82,6 +84,7 @@ class EvalConfig:
 
     model: str = ""
     sam: str = ""
+    adapters: str = ""
     data_root: str = "runs/quickstart/data"
     subsets: tuple[str, ...] = SYNTH_EVAL
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
@@ -99,13 +102,17 @@ class EvalConfig:
     def __post_init__(self) -> None:
         if not self.subsets:
             raise ConfigError("subsets is empty: name at least one subset")
+        if self.adapters and self.mode != "model":
+            raise ConfigError(f"adapters load onto the model, which mode={self.mode} does not run: drop adapters")
         if self.mode == "mean_box" and not self.train_subsets:
             raise ConfigError("mode=mean_box needs train_subsets (the split whose mean box it takes)")
         if self.grid_cases < 0:
             raise ConfigError(f"grid_cases must be >= 0, got {self.grid_cases}")
-        unknown = [name for name in self.subsets + self.train_subsets if name not in SUBSETS]
+        unknown = [name for name in self.subsets + self.train_subsets if name not in SUBSETS and not is_manifest(name)]
         if unknown:
-            raise ConfigError(f"unknown subset(s) {', '.join(unknown)}; known: {', '.join(SUBSETS)}")
+            raise ConfigError(
+                f"unknown subset(s) {', '.join(unknown)}; known: {', '.join(SUBSETS)}, or a manifest path"
+            )
         if self.batch_size < 1 or self.limit < 0:
             raise ConfigError(f"batch_size must be >= 1 and limit >= 0, got {self.batch_size} and {self.limit}")
 
@@ -117,7 +124,7 @@ register_preset(EvalConfig, "smoke")(lambda: EvalConfig(segment=preset(SegmentCo
 
 def is_reasoning(subset: str) -> bool:
     """Whether ``subset`` is a reasoning set (its index file is one of the ``*reasoning*`` pickles)."""
-    file = SUBSETS[subset].file
+    file = SUBSETS[subset].file if subset in SUBSETS else None  # a manifest is not one
     return file is not None and "reasoning" in file
 
 
@@ -260,7 +267,7 @@ def _answer(
             if not cfg.model or not cfg.sam:
                 raise ConfigError("model and sam must be set: pass --model QWEN_FOLDER --sam SAM2_FOLDER")
             mesh = local_mesh(cfg.mesh)
-            segmenter = Segmenter.from_pretrained(cfg.model, cfg.sam, cfg.segment, mesh)
+            segmenter = Segmenter.from_pretrained(cfg.model, cfg.sam, cfg.segment, mesh, cfg.adapters)
         about = {"mesh": _mesh_of(segmenter)}
         if about["mesh"]:
             log.info("eval: the answers are split over mesh %s", about["mesh"])

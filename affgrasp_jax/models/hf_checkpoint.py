@@ -13,9 +13,13 @@ is here, the same for both models:
   mis-shaped tensors (all of them listed, up to ten of each).
 - Saving writes ``config.json`` and the tensors in the model's parameter dtype (LoRA adapters
   merged), sharded with an index past ``max_shard_bytes``; tensors reach the host one shard at a time.
+- LoRA adapters alone are a PEFT folder (``adapter_config.json`` + ``adapter_model.safetensors``)
+  both ways: ``save_adapters`` writes one that ``peft`` applies to transformers' model, and
+  ``load_adapters`` puts one written by ``peft`` (or ``save_adapters``) onto our model, the
+  ``NameMap`` giving the module names both ways; what our LoRA layers cannot hold is refused.
 
 A model class inherits ``Pretrained`` and sets its ``checkpoint_format``; it then has the one
-``from_pretrained`` / ``save_pretrained`` pair of the package.
+``from_pretrained`` / ``save_pretrained`` pair of the package, and ``load_adapters`` / ``save_adapters``.
 """
 
 from __future__ import annotations
@@ -23,12 +27,14 @@ from __future__ import annotations
 import dataclasses
 import json
 import logging
+import math
 import os
 import re
 from pathlib import Path
-from typing import Any, Callable, ClassVar, Iterator, Mapping, TypeVar
+from typing import Any, Callable, ClassVar, Iterator, Mapping, Sequence, TypeVar
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 from flax import nnx, traverse_util
 from safetensors import SafetensorError, safe_open
@@ -37,7 +43,7 @@ from safetensors.numpy import save_file
 from affgrasp_jax.config import ConfigError
 from affgrasp_jax.errors import DISK_ERRNOS, CheckpointError, DiskError
 from affgrasp_jax.models.dtypes import dtype_overrides, normalize_dtype
-from affgrasp_jax.models.lora import lora_layers, merged_state
+from affgrasp_jax.models.lora import LoraConfig, apply_lora, linear_layers, lora_layers, merged_state
 from affgrasp_jax.parallel.partition import Rules, path_name, spec_for
 
 log = logging.getLogger(__name__)
@@ -209,9 +215,9 @@ def _headers(files: Mapping[str, Path], names: list[str]) -> dict[str, tuple[tup
     return shapes
 
 
-def _listing(names: list[str]) -> str:
+def _listing(names: list[str], separator: str = ", ") -> str:
     more = f" and {len(names) - _LISTED} more" if len(names) > _LISTED else ""
-    return ", ".join(names[:_LISTED]) + more
+    return separator.join(names[:_LISTED]) + more
 
 
 def load_pretrained(
@@ -365,6 +371,13 @@ def save_pretrained(
 
 
 ADAPTER_CONFIG_FILE, ADAPTER_FILE = "adapter_config.json", "adapter_model.safetensors"
+ADAPTER_PICKLE_FILE = "adapter_model.bin"
+
+
+def _checkpoint_module(name_map: NameMap, path: str, layer: Any) -> str:
+    """The checkpoint name, without ``.weight``, of the linear ``layer`` at model path ``path``."""
+    name, _ = name_map.tensor(f"{path}/kernel", tuple(layer.kernel.get_value().shape))
+    return name.removesuffix(".weight")
 
 
 def save_adapters(
@@ -395,8 +408,7 @@ def save_adapters(
     ((rank, scaling, dropout),) = settings
     tensors, modules = {}, []
     for path, layer in layers:
-        name, _ = name_map.tensor(f"{path}/kernel", tuple(layer.kernel.get_value().shape))
-        module = name_map.module(name.removesuffix(".weight"))
+        module = name_map.module(_checkpoint_module(name_map, path, layer))
         modules.append(module)
         for part, value in (("lora_A", layer.lora_a), ("lora_B", layer.lora_b)):
             tensors[f"base_model.model.{module}.{part}.weight"] = np.ascontiguousarray(
@@ -419,6 +431,228 @@ def save_adapters(
     }
     (folder / ADAPTER_CONFIG_FILE).write_text(json.dumps(config, indent=2) + "\n")
     return folder
+
+
+# PEFT settings our LoRA layers cannot hold, refused when set: the field and what it asks for
+_UNSUPPORTED = (
+    ("use_dora", "DoRA's magnitude vectors"),
+    ("modules_to_save", "fully trained copies of whole modules"),
+    ("rank_pattern", "a rank per module"),
+    ("alpha_pattern", "an alpha per module"),
+    ("lora_bias", "a bias on lora_B"),
+    ("layer_replication", "replicated layers"),
+    ("target_parameters", "adapters on bare parameters"),
+    ("trainable_token_indices", "trained rows of the embeddings"),
+    ("alora_invocation_tokens", "activated LoRA"),
+    ("use_qalora", "QA-LoRA"),
+    ("use_bdlora", "block-diagonal LoRA"),
+    ("arrow_config", "Arrow routing"),
+    ("kasa_config", "KaSA"),
+    ("monteclora_config", "MonteCLoRA"),
+)
+_ADAPTER_KEY = re.compile(r"^base_model\.model\.(?P<module>.+)\.lora_(?P<part>[AB])\.weight$")
+
+
+@dataclasses.dataclass(frozen=True)
+class PeftLora:
+    """What our LoRA layers take from a PEFT ``adapter_config.json`` (``read_adapter_config``).
+
+    ``alpha`` is in ``LoraConfig``'s convention, the scaling times the rank (rsLoRA's
+    ``lora_alpha / sqrt(r)`` scaling included); ``target_modules`` is PEFT's: a regex of module
+    names (``all-linear``: every linear layer), or names and name suffixes. ``narrowed``:
+    ``layers_to_transform`` or ``exclude_modules`` leave some targeted modules without adapters.
+    """
+
+    rank: int
+    alpha: float
+    dropout: float
+    target_modules: str | tuple[str, ...]
+    narrowed: bool = False
+
+    def _entries(self) -> tuple[str, ...]:
+        return (self.target_modules,) if isinstance(self.target_modules, str) else self.target_modules
+
+    def _picks(self, entry: str, module: str) -> bool:
+        if isinstance(self.target_modules, str):  # PEFT's rule: a regex matches the whole name
+            return entry == "all-linear" or re.fullmatch(entry, module) is not None
+        return module == entry or module.endswith(f".{entry}")
+
+    def targets(self, names: Sequence[str]) -> bool:
+        """Whether ``target_modules`` picks a module known by any of ``names``."""
+        return any(self._picks(entry, name) for entry in self._entries() for name in names)
+
+    def unmatched(self, names: Sequence[str]) -> list[str]:
+        """The ``target_modules`` entries (a regex is one) that pick none of ``names``."""
+        return [entry for entry in self._entries() if not any(self._picks(entry, name) for name in names)]
+
+
+def _number(config: dict[str, Any], key: str, path: Path, *, high: float | None = None) -> float:
+    value = config.get(key)
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise CheckpointError(f"{path}: {key} must be a number, got {value!r}")
+    if value < 0 or (high is not None and value >= high):
+        raise CheckpointError(f"{path}: {key} must be >= 0" + (f" and < {high}" if high else "") + f", got {value!r}")
+    return float(value)
+
+
+def read_adapter_config(folder: str | Path) -> PeftLora:
+    """The LoRA settings of the PEFT folder ``folder`` (``r``, ``lora_alpha``, ``use_rslora``,
+    ``lora_dropout``, ``target_modules``).
+
+    A ``CheckpointError`` names the folder or file that is not there, and the field of any setting
+    our LoRA layers cannot hold: another ``peft_type``, ``bias`` other than ``none``, DoRA
+    (``use_dora``), ``modules_to_save``, per-module ranks or alphas, and the other LoRA variants
+    (``_UNSUPPORTED``). ``fan_in_fan_out`` changes nothing: PEFT stores ``nn.Linear`` adapters one way.
+    """
+    folder = Path(folder)
+    if not folder.is_dir():
+        raise CheckpointError(
+            f"adapter folder {folder} does not exist" if not folder.exists() else f"adapter folder {folder} is a file"
+        )
+    path = folder / ADAPTER_CONFIG_FILE
+    try:
+        config = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise CheckpointError(f"{folder} has no {ADAPTER_CONFIG_FILE}: not a PEFT adapter folder") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError, RecursionError) as err:
+        raise CheckpointError(f"{path} cannot be read as JSON: {type(err).__name__}: {err}") from err
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{path} must hold a JSON object, got {type(config).__name__}")
+    if config.get("peft_type", "LORA") != "LORA":
+        raise CheckpointError(f"{path}: peft_type is {config['peft_type']!r}; only LORA adapters load")
+    if config.get("bias", "none") != "none":
+        raise CheckpointError(f"{path}: bias={config['bias']!r} trains biases too; only bias='none' loads")
+    for key, what in _UNSUPPORTED:
+        if config.get(key):
+            raise CheckpointError(f"{path}: {key}={config[key]!r} asks for {what}, which our LoRA layers cannot hold")
+    rank = config.get("r")
+    if isinstance(rank, bool) or not isinstance(rank, int) or rank < 1:
+        raise CheckpointError(f"{path}: r must be a positive integer, got {rank!r}")
+    alpha = _number(config, "lora_alpha", path)
+    scaling = alpha / math.sqrt(rank) if config.get("use_rslora") else alpha / rank
+    targets = config.get("target_modules")
+    if isinstance(targets, list) and targets and all(isinstance(t, str) for t in targets):
+        targets = tuple(targets)
+    elif isinstance(targets, str) and targets:
+        try:
+            re.compile(targets)
+        except re.error as err:
+            raise CheckpointError(f"{path}: target_modules {targets!r} is not a regex: {err}") from err
+    else:
+        raise CheckpointError(f"{path}: target_modules must be a regex or a list of module names, got {targets!r}")
+    return PeftLora(
+        rank=rank,
+        alpha=scaling * rank,
+        dropout=_number(config, "lora_dropout", path, high=1.0) if "lora_dropout" in config else 0.0,
+        target_modules=targets,
+        narrowed=config.get("layers_to_transform") is not None or bool(config.get("exclude_modules")),
+    )
+
+
+def _adapter_file(folder: Path) -> Path:
+    file = folder / ADAPTER_FILE
+    if file.is_file():
+        return file
+    if (folder / ADAPTER_PICKLE_FILE).is_file():
+        raise CheckpointError(
+            f"{folder} holds its adapters as {ADAPTER_PICKLE_FILE} (a pickle), which is not read: save them as "
+            f"{ADAPTER_FILE} (PEFT's save_pretrained does by default)"
+        )
+    raise CheckpointError(f"{folder} has no {ADAPTER_FILE}")
+
+
+def load_adapters(
+    model: nnx.Module, folder: str | Path, name_map: NameMap, *, rngs: nnx.Rngs | None = None
+) -> LoraConfig:
+    """Puts the LoRA adapters of the PEFT folder ``folder`` onto ``model`` (built, without adapters)
+    and returns their ``LoraConfig``, whose ``target`` names exactly the adapted paths.
+
+    ``folder`` is what ``save_adapters`` or PEFT's ``save_pretrained`` writes: ``adapter_config.json``
+    (``read_adapter_config``) and ``adapter_model.safetensors``, whose
+    ``base_model.model.<module>.lora_A.weight`` (rank, in) and ``lora_B.weight`` (out, rank) go onto
+    the ``nnx.Linear`` that ``name_map`` calls ``<module>`` (transformers' spelling, ``name_map.module``,
+    or the checkpoint's), in its dtype; ``rngs`` seeds the adapters' dropout. One ``CheckpointError``
+    lists every problem: a ``target_modules`` entry or an adapted module with no linear layer of the
+    model, a missing or mis-shaped ``lora_A`` / ``lora_B``, a targeted layer without adapters, a
+    tensor that is not a LoRA matrix, a non-floating dtype.
+    """
+    folder = Path(folder)
+    settings = read_adapter_config(folder)
+    if lora_layers(model):
+        raise ValueError(f"{type(model).__name__} has LoRA adapters already: load the folder's onto the bare model")
+    layers = {_checkpoint_module(name_map, path, layer): (path, layer) for path, layer in linear_layers(model)}
+    names = {module: (name_map.module(module), module) for module in layers}  # both spellings of each
+    file = _adapter_file(folder)
+    with _open(file) as f:
+        keys = list(f.keys())
+    stored = _headers(dict.fromkeys(keys, file), keys)
+    found: dict[str, dict[str, str]] = {}  # our module -> {"A" | "B": tensor name}
+    strangers, homeless = [], set()
+    for key in sorted(stored):
+        match = _ADAPTER_KEY.match(key)
+        if not match:
+            strangers.append(key)
+            continue
+        module = name_map.canonical(match["module"] + ".weight").removesuffix(".weight")
+        if module in layers:
+            found.setdefault(module, {})[match["part"]] = key
+        else:
+            homeless.add(match["module"])
+    model_name = type(model).__name__
+    problems = []
+    unmatched = settings.unmatched([name for pair in names.values() for name in pair])
+    if unmatched:
+        problems.append(f"no linear layer of {model_name} for target_modules {_listing(unmatched)}")
+    if homeless:
+        problems.append(f"adapters of module(s) {model_name} has no linear layer for: {_listing(sorted(homeless))}")
+    if strangers:
+        problems.append(f"tensor(s) that are not LoRA matrices: {_listing(strangers)}")
+    if not settings.narrowed and settings.target_modules != "all-linear":  # each targeted layer has adapters
+        bare = sorted(names[m][0] for m in layers if m not in found and settings.targets(names[m]))
+        if bare:
+            problems.append(f"targeted module(s) without adapters: {_listing(bare)}")
+    misfits = []
+    for module, parts in sorted(found.items()):
+        in_features, out_features = layers[module][1].kernel.get_value().shape
+        for part, need in (("A", (settings.rank, in_features)), ("B", (out_features, settings.rank))):
+            key = parts.get(part, f"base_model.model.{names[module][0]}.lora_{part}.weight")
+            if part not in parts:
+                misfits.append(f"missing tensor {key}")
+                continue
+            have, kind = stored[key]
+            if have != need:
+                misfits.append(f"{key} has shape {have}, the layer needs {need} (r={settings.rank})")
+            if not kind.startswith(("F", "BF")):
+                misfits.append(f"{key} is stored as {kind}, not a floating dtype")
+    if misfits:
+        problems.append(_listing(misfits, "; "))
+    if not found and not problems:
+        problems.append(f"{file.name} holds no adapters")
+    if problems:
+        raise CheckpointError(f"adapters {folder} do not fit {model_name}: " + "; ".join(problems))
+
+    paths = {layers[module][0]: parts for module, parts in found.items()}
+    target = "^(?:" + "|".join(re.escape(path) for path in sorted(paths)) + ")$"
+    config = LoraConfig(rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout, target=target)
+    apply_lora(model, config, rngs=nnx.Rngs(0) if rngs is None else rngs)
+    adapted = dict(lora_layers(model))
+    by_key = {key: (path, part) for path, parts in paths.items() for part, key in parts.items()}
+    for key, tensor in _read(file, sorted(by_key)):
+        path, part = by_key[key]
+        variable = adapted[path].lora_a if part == "A" else adapted[path].lora_b
+        variable.set_value(jnp.asarray(tensor.T, dtype=variable.get_value().dtype))
+    log.info("loaded %d LoRA adapters (rank %d, alpha %g) from %s", len(paths), settings.rank, settings.alpha, folder)
+    return config
+
+
+def add_adapters(model: nnx.Module, lora: LoraConfig, adapters: str | Path = "", *, rngs: nnx.Rngs) -> LoraConfig:
+    """The adapters a run trains on ``model`` (a ``Pretrained`` model): those of the PEFT folder
+    ``adapters`` when one is named (``Pretrained.load_adapters``; ``lora`` is then unused), else
+    fresh ``lora`` ones (``apply_lora``). Returns their config."""
+    if adapters:
+        return model.load_adapters(adapters, rngs=rngs)  # type: ignore[attr-defined]
+    apply_lora(model, lora, rngs=rngs)
+    return lora
 
 
 # --------------------------------------------------------------------------------------------
@@ -491,6 +725,12 @@ class Pretrained:
             name_map=fmt.name_map(config),
             max_shard_bytes=max_shard_bytes,
         )
+
+    def load_adapters(self, folder: str | Path, *, rngs: nnx.Rngs | None = None) -> LoraConfig:
+        """Puts the LoRA adapters of a PEFT folder (``adapter_config.json`` + ``adapter_model.safetensors``,
+        as ``save_adapters`` or PEFT writes them) onto the model, unmerged (``load_adapters``); returns
+        their ``LoraConfig``. What our LoRA layers cannot hold is a ``CheckpointError`` naming it."""
+        return load_adapters(self, folder, self.checkpoint_format.name_map(self.config), rngs=rngs)  # type: ignore[attr-defined, arg-type]
 
     def save_adapters(self, folder: str | Path, base_model: str | Path = "") -> Path:
         """Writes the LoRA adapters alone as a PEFT folder (``save_adapters``) for the checkpoint

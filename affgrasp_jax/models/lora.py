@@ -120,6 +120,15 @@ def lora_layers(model: nnx.Module) -> list[tuple[str, LoRALinear]]:
     return [(path_name(p), node) for p, node in nnx.iter_graph(model) if isinstance(node, LoRALinear)]
 
 
+def _linears(model: nnx.Module) -> list[tuple[tuple, nnx.Linear]]:
+    return [(path, node) for path, node in nnx.iter_graph(model) if type(node) is nnx.Linear and path]
+
+
+def linear_layers(model: nnx.Module) -> list[tuple[str, nnx.Linear]]:
+    """(path, layer) of every plain ``nnx.Linear`` of ``model`` (no adapter yet): what ``apply_lora`` can wrap."""
+    return [(path_name(path), node) for path, node in _linears(model)]
+
+
 def apply_lora(model: nnx.Module, cfg: LoraConfig, *, rngs: nnx.Rngs) -> list[str]:
     """Wraps every ``nnx.Linear`` whose path matches ``cfg.target``; returns the wrapped paths.
 
@@ -128,11 +137,7 @@ def apply_lora(model: nnx.Module, cfg: LoraConfig, *, rngs: nnx.Rngs) -> list[st
     if not cfg.rank:
         return []
     regex = re.compile(cfg.target)
-    targets = [
-        path
-        for path, node in nnx.iter_graph(model)
-        if type(node) is nnx.Linear and path and regex.search(path_name(path))
-    ]
+    targets = [path for path, _ in _linears(model) if regex.search(path_name(path))]
     if not targets:
         raise ConfigError(f"lora.target {cfg.target!r} matches no nnx.Linear layer of {type(model).__name__}")
     for path in targets:

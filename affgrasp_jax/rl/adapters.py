@@ -93,7 +93,9 @@ def _columns_reward(cfg: RewardConfig | None, component: str) -> ColumnsReward:
     ) -> list[float]:
         texts = [_text(completion, f"completions[{i}]") for i, completion in enumerate(completions)]
         items = [_items(value, f"targets[{i}]") for i, value in enumerate(targets)]
-        return score(texts, items, [tuple(size) for size in image_size], cfg)[component].astype(float).tolist()
+        asked = None if prompts is None else [_text(prompt, f"prompts[{i}]") for i, prompt in enumerate(prompts)]
+        rewards = score(texts, items, [tuple(size) for size in image_size], cfg, asked)
+        return rewards[component].astype(float).tolist()
 
     reward.__name__ = reward.__qualname__ = f"affgrasp_{component}"
     return reward
@@ -104,7 +106,7 @@ def _scored(texts: list[str], truths: list[Any], cfg: RewardConfig | None, total
     parsed = [_ground_truth(truth, f"ground_truth[{i}]") for i, truth in enumerate(truths)]
     rewards = score(texts, [items for items, _ in parsed], [size for _, size in parsed], cfg)
     return [
-        {total: float(rewards["total"][i]), **{name: float(rewards[name][i]) for name in COMPONENTS}}
+        {total: float(rewards["total"][i]), **{name: float(v[i]) for name, v in rewards.items() if name != "total"}}
         for i in range(len(texts))
     ]
 

@@ -5,16 +5,22 @@ Nothing here knows a model, a trainer or a dataset, so any JAX trainer can impor
 - ``group_advantages``: each completion's reward relative to the other completions of its prompt,
   ``(r - group mean) / (std + eps)`` (the paper's A_i), with the std of the group (GRPO), of the
   whole batch, or none at all (Dr. GRPO).
-- ``grpo_loss``: per token, the PPO clipped ratio objective against the rollout's log-probs (the
-  old policy: with one optimizer step per rollout they need no separate pass), plus ``beta`` times
-  the k3 estimator of KL(pi || pi_ref), ``exp(ref - logp) - (ref - logp) - 1``, minus an optional
-  entropy bonus. The ratio is clipped to ``[1 - clip_eps, 1 + clip_eps_high]`` (DAPO's clip-higher
-  when ``clip_eps_high`` > ``clip_eps``) and taken per token, or per sequence (``ratio_level``
-  ``sequence``: GSPO's ``exp`` of the mean token log-ratio, shared by the sequence's tokens). The
-  token losses are averaged over the unmasked tokens of the batch (``token_mean``: TRL's ``bnpo``,
-  and its ``dapo`` on one batch), per sequence then over sequences (``seq_mean_token_mean``: TRL's
-  ``grpo``), or summed and divided by rows x the completion width (``dr_grpo``, Dr. GRPO's
-  constant normaliser).
+- ``grpo_loss``: per token, the PPO clipped ratio objective against the old policy's log-probs
+  (the rollout's: the first update on a rollout has ratio 1, later ones, ``num_iterations`` > 1,
+  see the drift), plus ``beta`` times the k3 estimator of KL(pi || pi_ref),
+  ``exp(ref - logp) - (ref - logp) - 1``, minus an optional entropy bonus. The ratio is clipped to
+  ``[1 - clip_eps, 1 + clip_eps_high]`` (DAPO's clip-higher when ``clip_eps_high`` > ``clip_eps``)
+  and taken per token, or per sequence (``ratio_level`` ``sequence``: GSPO's ``exp`` of the mean
+  token log-ratio, shared by the sequence's tokens). The token losses aggregate as TRL's
+  ``loss_type`` does: ``dapo`` and ``bnpo`` average over the unmasked tokens (on one batch they are
+  the same; over micro-batches ``dapo`` stays the whole batch's token mean and ``bnpo`` averages the
+  chunks' token means), ``grpo`` averages per sequence, then over the sequences that have tokens,
+  and ``dr_grpo`` sums and divides by rows x the completion width (Dr. GRPO's constant normaliser).
+- ``finished_rows`` / ``truncation_mask``: which completions ended with a stop token, and the
+  completion mask with the cut-off ones zeroed (DAPO's masking of truncated completions: they train
+  nothing, while their rewards still count in their group's advantages).
+- ``groups_with_spread``: the groups whose rewards differ (DAPO's dynamic sampling keeps only those:
+  a group of equal rewards has advantages 0 and carries no signal).
 
 Arrays are ``[rows, tokens]`` with rows ordered group by group (row ``b * G + g`` is completion g
 of prompt b, as the rollout engine returns them). Both functions are jittable (their string
@@ -23,7 +29,7 @@ options are static) and ``grpo_loss`` is differentiable in ``logps``.
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Literal, get_args
 
 import chex
 import jax
@@ -31,7 +37,7 @@ import jax.numpy as jnp
 
 Std = Literal["unbiased", "biased", "none"]
 Scale = Literal["group", "batch"]
-Aggregation = Literal["token_mean", "seq_mean_token_mean", "dr_grpo"]
+Aggregation = Literal["dapo", "bnpo", "grpo", "dr_grpo"]
 RatioLevel = Literal["token", "sequence"]
 
 
@@ -89,7 +95,7 @@ def grpo_loss(
     mask: jax.Array,
     clip_eps: float = 0.2,
     beta: float = 0.01,
-    aggregation: Aggregation = "token_mean",
+    aggregation: Aggregation = "dapo",
     entropy: jax.Array | None = None,
     entropy_coeff: float = 0.0,
     clip_eps_high: float | None = None,
@@ -111,8 +117,8 @@ def grpo_loss(
     chex.assert_shape(advantages, (logps.shape[0],))
     if beta and ref_logps is None:
         raise ValueError("beta > 0 needs ref_logps (the reference policy's log-probs)")
-    if aggregation not in ("token_mean", "seq_mean_token_mean", "dr_grpo"):
-        raise ValueError(f"aggregation must be token_mean, seq_mean_token_mean or dr_grpo, got {aggregation!r}")
+    if aggregation not in get_args(Aggregation):
+        raise ValueError(f"aggregation must be one of {get_args(Aggregation)}, got {aggregation!r}")
     if ratio_level not in ("token", "sequence"):
         raise ValueError(f"ratio_level must be token or sequence, got {ratio_level!r}")
     high = clip_eps if clip_eps_high is None else clip_eps_high
@@ -143,7 +149,7 @@ def grpo_loss(
         metrics["entropy"] = masked_mean(entropy.astype(jnp.float32), mask)
         if entropy_coeff:
             per_token = per_token - entropy_coeff * entropy.astype(jnp.float32)
-    if aggregation == "token_mean":
+    if aggregation in ("dapo", "bnpo"):
         loss = masked_mean(per_token, mask)
     elif aggregation == "dr_grpo":
         loss = jnp.sum(per_token * mask) / (mask.shape[0] * mask.shape[1])
@@ -152,3 +158,31 @@ def grpo_loss(
         per_row = jnp.sum(per_token * mask, axis=1) / jnp.maximum(lengths, 1.0)
         loss = jnp.sum(per_row) / jnp.maximum(jnp.sum(lengths > 0), 1)
     return loss, metrics
+
+
+def finished_rows(completion_ids: jax.Array, completion_mask: jax.Array, stop_ids: tuple[int, ...]) -> jax.Array:
+    """``[rows]`` bool: the completions whose last unmasked token is one of ``stop_ids`` (an empty
+    completion has not finished)."""
+    chex.assert_rank([completion_ids, completion_mask], 2)
+    chex.assert_equal_shape([completion_ids, completion_mask])
+    lengths = jnp.sum(completion_mask.astype(jnp.int32), axis=1)
+    last = jnp.take_along_axis(completion_ids, jnp.maximum(lengths - 1, 0)[:, None], axis=1)[:, 0]
+    return (lengths > 0) & jnp.isin(last, jnp.asarray(stop_ids, completion_ids.dtype))
+
+
+def truncation_mask(completion_ids: jax.Array, completion_mask: jax.Array, stop_ids: tuple[int, ...]) -> jax.Array:
+    """``completion_mask`` with the rows that did not finish (``finished_rows``: cut off at the token
+    budget) zeroed, so the loss sees only completions that ended."""
+    keep = finished_rows(completion_ids, completion_mask, stop_ids)
+    return completion_mask * keep[:, None].astype(completion_mask.dtype)
+
+
+def groups_with_spread(rewards: jax.Array, group_size: int) -> jax.Array:
+    """``[groups]`` bool of a flat ``[groups * group_size]`` reward array: the groups whose rewards
+    are not all equal."""
+    rewards = jnp.asarray(rewards)
+    chex.assert_rank(rewards, 1)
+    if group_size < 1 or rewards.shape[0] % group_size:
+        raise ValueError(f"{rewards.shape[0]} rewards do not split into groups of {group_size}")
+    grouped = rewards.reshape(-1, group_size)
+    return jnp.any(grouped != grouped[:, :1], axis=1)

@@ -28,6 +28,7 @@ from affgrasp_jax.config import ConfigError, register_preset
 from affgrasp_jax.config import preset as _preset
 from affgrasp_jax.padding import pow2_bucket
 from affgrasp_jax.rl.assignment import linear_sum_assignment
+from affgrasp_jax.rl.extra_rewards import check_spec, extra_scores
 from affgrasp_jax.rl.parsing import ParsedResponses, TargetArrays, encode_targets, parse_responses
 
 COMPONENTS = ("thinking_format", "answer_format", "accuracy", "non_repeat", "affordance")
@@ -50,6 +51,8 @@ class RewardConfig:
     Accuracy: matched one-to-one (optimal assignment) between predicted and true items; each
     criterion a matched pair meets adds ``1 / max(N, K)``: box IoU > ``iou_threshold``, box L1
     < ``box_l1_threshold`` and point distance < ``point_threshold``.
+    ``extra``: the user's own reward functions (``module:function`` or ``file.py:function``, TRL's
+    convention: ``rl.extra_rewards``), weighted by ``extra_weights`` (empty: 1 each) into the total.
     """
 
     schema: Literal["paper", "visionreasoner"] = "paper"
@@ -72,8 +75,17 @@ class RewardConfig:
     w_accuracy: float = 1.0
     w_non_repeat: float = 1.0
     w_affordance: float = 0.0
+    extra: tuple[str, ...] = ()
+    extra_weights: tuple[float, ...] = ()
 
     def __post_init__(self) -> None:
+        for spec in self.extra:
+            check_spec(spec)
+        if self.extra_weights and len(self.extra_weights) != len(self.extra):
+            raise ConfigError(
+                f"rewards.extra_weights holds {len(self.extra_weights)} weights for {len(self.extra)} "
+                "rewards.extra functions (empty: 1 each)"
+            )
         if self.max_items < 1 or self.max_sentences < 1:
             raise ConfigError(f"max_items and max_sentences must be >= 1, got {self.max_items}, {self.max_sentences}")
         if self.allowed_repeats < 0:
@@ -285,6 +297,7 @@ def score(
     targets: Sequence[Sequence[dict[str, Any]]],
     image_sizes: Sequence[tuple[float, float]],
     cfg: RewardConfig | None = None,
+    prompts: Sequence[str] | None = None,
 ) -> dict[str, np.ndarray]:
     """Scores responses against their ground truth; returns ``[B]`` float32 NumPy arrays.
 
@@ -294,11 +307,12 @@ def score(
         ``"point": [x, y]`` (plus ``"aff_methods"`` / ``"aff_parts"`` where known).
       image_sizes: per response, the (width, height) of the image its coordinates refer to.
       cfg: the reward config (default: the ``paper`` preset).
+      prompts: per response, its instruction (passed to ``cfg.extra``'s functions as ``prompts``).
 
     Returns:
-      ``thinking_format``, ``answer_format``, ``accuracy``, ``non_repeat``, ``affordance`` and
-      the weighted ``total``. Malformed responses score low, never raise; malformed targets or
-      sizes raise ``ValueError``.
+      ``thinking_format``, ``answer_format``, ``accuracy``, ``non_repeat``, ``affordance``, each of
+      ``cfg.extra`` as ``extra/<function>``, and the weighted ``total``. Malformed responses score
+      low, never raise; malformed targets or sizes raise ``ValueError``.
     """
     cfg = RewardConfig() if cfg is None else cfg
     n = len(responses)
@@ -316,7 +330,13 @@ def score(
         label_vocab=vocab,
     )
     truth = encode_targets(targets, max_items=cfg.max_items, label_vocab=vocab)
-    return score_parsed(parsed, truth, sizes, cfg)
+    out = score_parsed(parsed, truth, sizes, cfg)
+    if cfg.extra:
+        extra = extra_scores(cfg.extra, prompts, responses, targets, sizes)
+        weights = cfg.extra_weights or (1.0,) * len(cfg.extra)
+        out["total"] = out["total"] + sum(w * v for w, v in zip(weights, extra.values())).astype(np.float32)
+        out.update(extra)
+    return out
 
 
 def score_parsed(

@@ -4,9 +4,12 @@ One iteration (``GrpoTrainer.iteration``): a batch of prompts (the image and the
 the chat template, ``train.chat_batches``) -> G completions of each from the jitted group rollout
 (prompt prefix shared, ``RolloutEngine``) -> decoded and scored by the jitted rewards
 (``rl.rewards.score``, the ``paper`` or ``visionreasoner`` preset) -> group advantages
-(``rl.grpo.group_advantages``) -> one jitted, donated update (``train.grpo_step``: the rollout's
-log-probs are the old policy's, the reference is the same weights with the adapters off, or
-the starting weights' frozen copy where base weights train).
+(``rl.grpo.group_advantages``) -> ``update.iterations`` jitted, donated updates (``train.grpo_step``:
+the rollout's log-probs are the old policy's, the reference is the same weights with the adapters
+off, or the starting weights' frozen copy where base weights train). With
+``dynamic_sampling.enable``, groups without reward spread are replaced by groups of the next prompts
+before the update (``train.dynamic_sampling``); with ``update.mask_truncated``, completions cut off
+at the token budget train nothing.
 
 Every process of a multi-host run (``jax.distributed``) reads the same global batch and runs the
 same host-side steps (prompt encoding, decoding, rewards) on identical copies of the rollout, so
@@ -29,7 +32,7 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
@@ -44,11 +47,12 @@ from affgrasp_jax.models.lora import LoraConfig
 from affgrasp_jax.models.qwen2_5_vl import TEXT_LORA_TARGET
 from affgrasp_jax.models.qwen2_5_vl.rollout import Rollout, RolloutEngine, SamplerConfig, for_tokenizer
 from affgrasp_jax.prompting import SHORT_TEMPLATE, SegmentConfig
-from affgrasp_jax.rl.grpo import Scale, Std, group_advantages
-from affgrasp_jax.rl.rewards import COMPONENTS, score
+from affgrasp_jax.rl.grpo import Scale, Std, group_advantages, truncation_mask
+from affgrasp_jax.rl.rewards import score
 from affgrasp_jax.shipped import SHIPPED_SEGMENT
 from affgrasp_jax.train import policy
 from affgrasp_jax.train.chat_batches import ChatBatch
+from affgrasp_jax.train.dynamic_sampling import DynamicSamplingConfig, ScoredGroups, fill_with_spread
 from affgrasp_jax.train.flops import grpo_iteration_flops, measure_matmul_peak
 from affgrasp_jax.train.grpo_step import (
     GrpoStepConfig,
@@ -86,7 +90,8 @@ class GrpoTrainConfig(PolicyRunConfig):
     draws the training groups (``group_size`` is G; its stop and pad ids are the tokenizer's).
     ``prompts_per_step`` prompts x G completions make one step's batch. ``sample_every`` steps a
     few records go to ``samples.jsonl`` (0: never). ``peak_flops`` is the devices' FLOP/s for the
-    MFU figure (0: a matmul of the compute dtype is timed at the start).
+    MFU figure (0: a matmul of the compute dtype is timed at the start). ``dynamic_sampling``
+    refills the groups without reward spread from the next prompts (DAPO).
     """
 
     steps: int = C.number(500, ge=1)
@@ -97,6 +102,7 @@ class GrpoTrainConfig(PolicyRunConfig):
     sampler: SamplerConfig = dataclasses.field(default_factory=lambda: C.preset(SamplerConfig, "grpo"))
     advantages: AdvantageConfig = dataclasses.field(default_factory=AdvantageConfig)
     update: GrpoStepConfig = dataclasses.field(default_factory=GrpoStepConfig)
+    dynamic_sampling: DynamicSamplingConfig = dataclasses.field(default_factory=DynamicSamplingConfig)
     prompts_per_step: int = C.number(16, ge=1)
     sample_every: int = 10
     peak_flops: float = 0.0
@@ -168,9 +174,9 @@ def check_config(cfg: GrpoTrainConfig) -> None:
 
 
 def reward_metrics(rewards: dict[str, np.ndarray], valid: np.ndarray, prefix: str = "reward") -> dict[str, float]:
-    """Mean and std of every reward component over the ``valid`` rows."""
+    """Mean and std of every reward component (the user's ``extra/`` ones too) over the ``valid`` rows."""
     out = {}
-    for name in (*COMPONENTS, "total"):
+    for name in rewards:
         values = rewards[name][valid]
         out[f"{prefix}/{name}"] = float(values.mean()) if values.size else 0.0
         out[f"{prefix}/{name}_std"] = float(values.std()) if values.size else 0.0
@@ -182,7 +188,13 @@ class GrpoTrainer(policy.PolicyTrainer):
 
     def __init__(self, cfg: GrpoTrainConfig, mesh: Mesh | None = None):
         check_config(cfg)
-        super().__init__(cfg, cfg.prompts_per_step * cfg.sampler.group_size, cfg.sampler.prompt_buckets, mesh)
+        super().__init__(
+            cfg,
+            cfg.prompts_per_step * cfg.sampler.group_size,
+            cfg.sampler.prompt_buckets,
+            mesh,
+            updates_per_step=cfg.update.iterations,
+        )
         self.group = cfg.sampler.group_size
         self.sampler = for_tokenizer(cfg.sampler, self.tokenizer)
         self.engine = RolloutEngine(self.graphdef, self.model_config, self.sampler, self.mesh)
@@ -222,22 +234,51 @@ class GrpoTrainer(policy.PolicyTrainer):
             vision_trains=self.vision_trains,
         )["total"]
 
-    def iteration(
-        self, state: dict[str, Any], prompts: ChatBatch, step: int
-    ) -> tuple[dict[str, Any], dict[str, float]]:
-        """One GRPO step from ``prompts``: rollout, rewards, advantages, update; returns the new state
-        and the step's metrics (the update's, the rewards', lengths, timings)."""
-        cfg, group = self.cfg, self.group
+    def scored_rollout(
+        self, trainable: Any, prompts: ChatBatch, key: jax.Array, seconds: dict[str, float] | None = None
+    ) -> ScoredGroups:
+        """G sampled completions of each of ``prompts`` under ``trainable``, scored by the rewards;
+        the time each part took is added to ``seconds`` (keys ``rollout`` and ``rewards``)."""
         started = time.perf_counter()
-        rollout = self.rollout(self.engine, state["trainable"], prompts, jax.random.fold_in(self.base_key, step))
+        rollout = self.rollout(self.engine, trainable, prompts, key)
         rolled = time.perf_counter()
-        valid = np.repeat(prompts.valid, group)
         rewards = score(
             rollout.text,
-            [t for t in prompts.targets for _ in range(group)],
-            np.repeat(prompts.image_sizes, group, axis=0),
-            cfg.rewards,
+            [t for t in prompts.targets for _ in range(self.group)],
+            np.repeat(prompts.image_sizes, self.group, axis=0),
+            self.cfg.rewards,
+            prompts=[text for text in prompts.instructions for _ in range(self.group)],
         )
+        if seconds is not None:
+            seconds["rollout"] = seconds.get("rollout", 0.0) + rolled - started
+            seconds["rewards"] = seconds.get("rewards", 0.0) + time.perf_counter() - rolled
+        return ScoredGroups(prompts, rollout, rewards)
+
+    def iteration(
+        self,
+        state: dict[str, Any],
+        prompts: ChatBatch,
+        step: int,
+        refill: Callable[[], ChatBatch] | None = None,
+    ) -> tuple[dict[str, Any], dict[str, float]]:
+        """One GRPO step from ``prompts``: rollout, rewards, advantages, updates; returns the new state
+        and the step's metrics (the update's, the rewards' over ``prompts``, lengths, timings).
+        ``refill`` gives the next prompts of the run, for dynamic sampling."""
+        cfg, group = self.cfg, self.group
+        started, timings = time.perf_counter(), {}
+        key = jax.random.fold_in(self.base_key, step)
+        drawn = self.scored_rollout(state["trainable"], prompts, key, timings)
+        extra: dict[str, float] = {}
+        batch = drawn
+        if cfg.dynamic_sampling.enable:
+            if refill is None:
+                raise ValueError("dynamic sampling needs refill= (the next prompts of the run)")
+
+            def draw(index: int) -> ScoredGroups:
+                return self.scored_rollout(state["trainable"], refill(), jax.random.fold_in(key, index), timings)
+
+            batch, extra = fill_with_spread(drawn, draw, cfg.dynamic_sampling.max_refills, self.sampler.pad_token_id)
+        rollout, rewards, valid = batch.rollout, batch.rewards, np.repeat(batch.prompts.valid, group)
         advantages = np.asarray(
             group_advantages(
                 jnp.asarray(rewards["total"]),
@@ -247,53 +288,69 @@ class GrpoTrainer(policy.PolicyTrainer):
                 scale=cfg.advantages.scale,
             )
         )
-        # placeholder rows (padding, unreadable samples) train nothing
-        rollout = rollout.replace(completion_mask=np.asarray(rollout.completion_mask) * valid[:, None])
+        # placeholder rows (padding, unreadable samples) train nothing; nor, if asked, cut-off completions
+        mask = np.asarray(rollout.completion_mask) * valid[:, None]
+        if cfg.update.mask_truncated:
+            mask = np.asarray(truncation_mask(rollout.completion_ids, mask, self.sampler.stop_token_ids))
+        rollout = rollout.replace(completion_mask=mask.astype(np.asarray(rollout.completion_mask).dtype))
         advantages = np.where(valid, advantages, 0.0).astype(np.float32)
         scored = time.perf_counter()
-        batch = prepare_update_batch(
-            self.model_config,
-            rollout,
-            advantages,
-            prompts.pixel_values,
-            prompts.image_grid_thw,
-            group_size=group,
-            micro_batches=cfg.update.micro_batches,
+        update_batch = policy.place_update_batch(
+            prepare_update_batch(
+                self.model_config,
+                rollout,
+                advantages,
+                batch.prompts.pixel_values,
+                batch.prompts.image_grid_thw,
+                group_size=group,
+                micro_batches=cfg.update.micro_batches,
+            ),
+            self.mesh,
         )
-        trainable, opt_state, update_metrics = self.update(
-            state["trainable"],
-            state["opt_state"],
-            self.frozen,
-            policy.place_update_batch(batch, self.mesh),
-            self.reference,
-        )
-        update_metrics = {k: float(policy.to_host(v)) for k, v in update_metrics.items()}
+        trainable, opt_state, history = state["trainable"], state["opt_state"], []
+        for _ in range(cfg.update.iterations):
+            trainable, opt_state, update_metrics = self.update(
+                trainable, opt_state, self.frozen, update_batch, self.reference
+            )
+            history.append({k: float(policy.to_host(v)) for k, v in update_metrics.items()})
+        # the first update's figures (ratio 1: on-policy), the last one's ratio and clipping, any skip
+        update_metrics = {
+            **history[0],
+            "skipped": max(h["skipped"] for h in history),
+            **(
+                {"ratio_mean_last": history[-1]["ratio_mean"], "clip_fraction_last": history[-1]["clip_fraction"]}
+                if len(history) > 1
+                else {}
+            ),
+        }
         finished = time.perf_counter()
-        lengths = np.asarray(rollout.lengths)[valid]
-        totals = rewards["total"].reshape(-1, group)[prompts.valid]
+        own = np.repeat(drawn.prompts.valid, group)  # the step's own prompts, as without dynamic sampling
+        lengths = np.asarray(drawn.rollout.lengths)[own]
+        totals = drawn.rewards["total"].reshape(-1, group)[drawn.prompts.valid]
         budget = self.sampler.max_new_tokens
         seconds = finished - started
-        flops = self.iteration_flops(prompts, rollout)
+        flops = self.iteration_flops(batch.prompts, rollout)
         metrics = {
             **update_metrics,
-            **reward_metrics(rewards, valid),
+            **reward_metrics(drawn.rewards, own),
+            **extra,
             "completion_len_mean": float(lengths.mean()) if lengths.size else 0.0,
             "completion_len_max": float(lengths.max(initial=0)),
             "completion_cut_fraction": float((lengths >= budget).mean()) if lengths.size else 0.0,
             "zero_std_groups": float((totals.std(axis=1) == 0).mean()) if totals.size else 0.0,
-            "valid_prompts": float(prompts.valid.sum()),
+            "valid_prompts": float(batch.prompts.valid.sum()),
             "long_prompts": float(self.long_prompts),
             "tokens_per_s": float(np.asarray(rollout.lengths).sum() / seconds),
             "tflop": flops / 1e12,
             "mfu": flops / seconds / self.peak_flops,
-            "time/rollout_s": rolled - started,
-            "time/rewards_s": scored - rolled,
+            "time/rollout_s": timings["rollout"],
+            "time/rewards_s": timings["rewards"],
             "time/update_s": finished - scored,
         }
         self.last_samples = [
             {
-                "sample_id": prompts.sample_ids[row // group],
-                "instruction": prompts.instructions[row // group],
+                "sample_id": batch.prompts.sample_ids[row // group],
+                "instruction": batch.prompts.instructions[row // group],
                 "response": rollout.text[row],
                 "reward": float(rewards["total"][row]),
                 "advantage": float(advantages[row]),
@@ -331,17 +388,25 @@ def train_grpo(
     if held_out is not None:
         held_out.start(state)
 
+    batches = policy.train_batches(
+        train_subset,
+        cfg.segment,
+        steps=cfg.steps * (1 + cfg.dynamic_sampling.enable * cfg.dynamic_sampling.max_refills),
+        batch_size=cfg.prompts_per_step,
+        seed=cfg.seed,
+    )
+
+    def refill() -> ChatBatch:
+        return trainer.chat_batch(next(batches), train_subset)
+
     def step_fn(state: dict[str, Any], prompts: tuple[ChatBatch, int]) -> tuple[dict[str, Any], dict[str, float]]:
-        state, metrics = trainer.iteration(state, *prompts)
+        state, metrics = trainer.iteration(state, *prompts, refill=refill)
         step = prompts[1]
         if jax.process_index() == 0 and cfg.sample_every and step % cfg.sample_every == 0:
             for record in trainer.last_samples:
                 append_to(samples_path, {"step": step, **record})
         return state, metrics
 
-    batches = policy.train_batches(
-        train_subset, cfg.segment, steps=cfg.steps, batch_size=cfg.prompts_per_step, seed=cfg.seed
-    )
     run = run_loop(
         cfg,
         step_fn,
@@ -355,6 +420,9 @@ def train_grpo(
         desc="train grpo",
         step_logs=(SAMPLES_FILE,),
         bar_keys=("reward/total", "reward/accuracy", "kl", "tokens_per_s"),
+        tables=lambda step: (
+            {"samples": trainer.last_samples} if cfg.sample_every and step % cfg.sample_every == 0 else {}
+        ),
     )
     report = policy.run_report(trainer, run)
     if run.stopped:

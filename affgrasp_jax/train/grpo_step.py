@@ -28,9 +28,10 @@ Three parts, host to device:
   log-probs as the old policy (one optimizer step per rollout, so no old-policy pass), gradients
   accumulated over the micro-batches by a ``lax.scan``, and ``optim.guarded_update``.
 
-Micro-batches are weighted so that the accumulated gradient is the full batch's: a chunk's
-``token_mean`` loss is its own token mean, so it counts with its share of the batch's completion
-tokens; a ``seq_mean_token_mean`` chunk counts with its share of the non-empty rows.
+Micro-batches are weighted so that the accumulated gradient is the one ``aggregation`` defines for
+the batch (TRL's ``loss_type``): a ``dapo`` chunk's loss is its own token mean, so it counts with its
+share of the batch's completion tokens; a ``grpo`` chunk counts with its share of the non-empty rows;
+``bnpo`` and ``dr_grpo`` chunks count equally (TRL's division by the accumulation steps).
 """
 
 from __future__ import annotations
@@ -71,7 +72,11 @@ class GrpoStepConfig:
     no reference pass, no ``kl`` metric), ``entropy_coeff`` the entropy bonus, ``aggregation`` how
     token losses average (``rl.grpo``), ``micro_batches`` how many chunks of whole groups the gradient
     is accumulated over, ``temperature`` the sampler's (``SamplerConfig.logprob_temperature``): the
-    policy is ``softmax(logits / temperature)``, as the rollout's log-probs are.
+    policy is ``softmax(logits / temperature)``, as the rollout's log-probs are. ``iterations``
+    optimizer updates run on each rollout (TRL's ``num_iterations``, the GRPO paper's mu), all
+    against the rollout's log-probs as the old policy. ``mask_truncated`` leaves the completions
+    that reached the token budget without a stop token out of the loss (their rewards still count
+    in their group's advantages).
     """
 
     clip_eps: float = 0.2
@@ -79,9 +84,11 @@ class GrpoStepConfig:
     ratio_level: RatioLevel = "token"
     beta: float = 0.01
     entropy_coeff: float = 0.0
-    aggregation: Aggregation = "token_mean"
+    aggregation: Aggregation = "dapo"
     micro_batches: int = 1
     temperature: float = 1.0
+    iterations: int = 1
+    mask_truncated: bool = False
 
     def __post_init__(self) -> None:
         if not 0 < self.clip_eps < 1:
@@ -98,6 +105,8 @@ class GrpoStepConfig:
             raise ConfigError(f"micro_batches must be >= 1, got {self.micro_batches}")
         if self.temperature <= 0:
             raise ConfigError(f"temperature must be > 0, got {self.temperature}")
+        if self.iterations < 1:
+            raise ConfigError(f"iterations must be >= 1 (optimizer updates per rollout), got {self.iterations}")
 
 
 def image_features(
@@ -318,11 +327,11 @@ def micro_batch_weights(completion_mask: jax.Array, aggregation: Aggregation) ->
     lengths = completion_mask.astype(jnp.float32).sum(axis=-1)  # [micro_batches, rows]
     tokens = lengths.sum(axis=-1)
     token_weights = tokens / jnp.maximum(tokens.sum(), 1.0)
-    if aggregation == "token_mean":
+    if aggregation == "dapo":
         return token_weights, token_weights
-    if aggregation == "dr_grpo":  # a chunk's loss is over its rows x the width, empty rows counted
-        rows = jnp.full(lengths.shape[:1], lengths.shape[1], jnp.float32)
-        return rows / rows.sum(), token_weights
+    if aggregation in ("bnpo", "dr_grpo"):  # chunks of equal rows count equally
+        chunks = lengths.shape[0]
+        return jnp.full((chunks,), 1.0 / chunks, jnp.float32), token_weights
     rows = (lengths > 0).sum(axis=-1).astype(jnp.float32)
     return rows / jnp.maximum(rows.sum(), 1.0), token_weights
 

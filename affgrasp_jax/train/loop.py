@@ -2,8 +2,9 @@
 
 ``run_loop`` owns what is the same for every trainer: resuming from the newest checkpoint (state
 and data-iterator position; a damaged newest one gives way to the newest that restores, logged:
-``Checkpointer.restore_newest``), the steps, the metrics log (``metrics.jsonl``), the progress bar,
-periodic evaluation, checkpoints (``checkpoints/``) and stopping. What a step computes is the
+``Checkpointer.restore_newest``), the steps, the metrics log (``metrics.jsonl``, and with
+``tensorboard`` or ``wandb`` its TensorBoard and Weights & Biases copies), the progress bar, periodic
+evaluation, checkpoints (``checkpoints/``) and stopping. What a step computes is the
 trainer's: ``step_fn(state, batch) -> (state, metrics)``, where ``metrics`` holds at least
 ``loss`` and ``skipped`` (1.0 when the step dropped a non-finite update and returned the state it
 was given: ``optim.guarded_update``).
@@ -14,9 +15,9 @@ written, so the newest checkpoint always follows a step whose update was applied
 ``max_nonfinite`` skipped steps in a row end the run with ``TrainingError``, leaving that
 checkpoint to resume from once the cause (a broken sample, a too-high learning rate) is gone.
 
-Order within a step: update, log record, periodic evaluation, checkpoint, ``stop_after``. A
-checkpoint therefore means "everything of this step is done", so a resumed run neither repeats nor
-loses an evaluation. The evaluation at the end runs after the last checkpoint, and again each time
+Order within a step: update, log record (and wandb tables), periodic evaluation, checkpoint,
+``stop_after``. A checkpoint therefore means "everything of this step is done", so a resumed run
+neither repeats nor loses an evaluation. The evaluation at the end runs after the last checkpoint, and again each time
 a finished run is started (it then runs no step).
 
 Preemption: while the loop runs, SIGTERM (what a TPU VM or a spot instance gets before it goes)
@@ -36,8 +37,9 @@ import math
 import os
 import signal
 import threading
+from functools import partial
 from pathlib import Path
-from typing import Any, Callable, Iterator, Protocol, Sequence
+from typing import Any, Callable, Iterator, Literal, Protocol, Sequence
 
 import jax
 import numpy as np
@@ -47,6 +49,7 @@ from affgrasp_jax import config as C
 from affgrasp_jax.errors import CheckpointError, InputError, Interrupted
 from affgrasp_jax.train.checkpoint import Checkpointer
 from affgrasp_jax.train.metrics import MetricsLog, StepTimer, progress, truncate_after
+from affgrasp_jax.train.wandb_log import WandbLog
 
 log = logging.getLogger(__name__)
 
@@ -116,6 +119,12 @@ class LoopConfig:
 
     ``max_nonfinite`` skipped (non-finite) steps in a row stop the run. ``tensorboard`` also
     writes the logged figures as TensorBoard event files under ``tensorboard/`` (needs tensorboardX).
+    ``wandb`` also logs them to a Weights & Biases run of ``wandb_project`` holding the run's
+    config (needs wandb; wandb's files go under ``wandb/``, its run id is kept in ``wandb_run_id``,
+    so a resumed run continues the same wandb run). ``wandb_mode``: ``online`` (after ``wandb
+    login``), ``offline`` (local files, uploaded later by ``wandb sync``), ``disabled``, or empty:
+    wandb's own choice (``WANDB_MODE``, else online). The entity and the rest come from wandb's
+    environment variables (``WANDB_ENTITY``, ...).
     """
 
     steps: int = C.number(ge=1)
@@ -125,6 +134,9 @@ class LoopConfig:
     eval_every: int = 0
     max_nonfinite: int = C.number(5, ge=1)
     tensorboard: bool = False
+    wandb: bool = False
+    wandb_project: str = "affgrasp-jax"
+    wandb_mode: Literal["", "online", "offline", "disabled"] = ""
 
 
 def _set_position(batches: Batches, saved: dict[str, Any]) -> None:
@@ -162,6 +174,7 @@ def run_loop(
     desc: str = "train",
     bar_keys: Sequence[str] = ("loss",),
     step_logs: Sequence[str] = (),
+    tables: Callable[[int], dict[str, list[dict[str, Any]]]] | None = None,
 ) -> LoopResult:
     """Runs (or resumes) ``cfg.steps`` steps of ``step_fn`` in ``run_dir``.
 
@@ -172,11 +185,18 @@ def run_loop(
     ends the run after the checkpoint of that step, as an interruption would (no evaluation at
     the end); calling again resumes it. ``step_logs`` are the trainer's own step-keyed JSON-lines
     files in ``run_dir`` (``samples.jsonl``), cut back to the restored step on resume as the
-    metrics log is.
+    metrics log is. ``tables(step)``, called after each step while a wandb run logs (``cfg.wandb``),
+    gives a few records to log there as tables at that step (name -> records; ``{}``: none), such
+    as sampled completions; they go to wandb only.
     """
     run_dir = Path(run_dir)
-    metrics = MetricsLog(run_dir / METRICS_FILE, run_dir / TENSORBOARD_DIR if cfg.tensorboard else None)
-    with Checkpointer(run_dir / CHECKPOINT_DIR, keep=cfg.keep_checkpoints) as ckpt, _stop_requests() as requested:
+    wandb = partial(WandbLog, run_dir, C.to_dict(cfg), cfg.wandb_project, cfg.wandb_mode) if cfg.wandb else None
+    metrics = MetricsLog(run_dir / METRICS_FILE, run_dir / TENSORBOARD_DIR if cfg.tensorboard else None, wandb)
+    with (
+        contextlib.closing(metrics),  # also when resuming fails: the wandb run is finished
+        Checkpointer(run_dir / CHECKPOINT_DIR, keep=cfg.keep_checkpoints) as ckpt,
+        _stop_requests() as requested,
+    ):
         start, skipped_total = 0, 0
         if ckpt.latest_step() is not None:
             start, state, saved = ckpt.restore_newest(state, lambda saved: _set_position(batches, saved))
@@ -211,6 +231,8 @@ def run_loop(
                     lr = {} if schedule is None else {"lr": float(schedule(step - 1))}
                     metrics.write({"step": step, **values, **lr, "skipped_steps": skipped_total, "step_s": seconds})
                     bar.set_postfix({key: f"{values[key]:.4f}" for key in bar_keys if key in values})
+                if tables is not None and metrics.logs_tables:
+                    metrics.write_tables(step, tables(step))
                 if streak >= cfg.max_nonfinite:
                     last = ckpt.latest_step()
                     where = (
@@ -237,7 +259,6 @@ def run_loop(
                     break
         finally:
             bar.close()
-            metrics.close()
     stopped = step < cfg.steps
     if evaluate is not None and not stopped:
         evaluate(step, state)

@@ -1,4 +1,4 @@
-"""What a run records: a JSONL metrics log, a progress bar, a step timer, a plot of the curves.
+"""What a run records: a JSONL metrics log (also to TensorBoard, wandb), a progress bar, a step timer, curves.
 
 The metrics log is appended to and flushed line by line, so a run that is stopped keeps every
 record written so far, and a resumed run continues the same file (records past the restored step
@@ -14,12 +14,13 @@ import logging
 import math
 import time
 from pathlib import Path
-from typing import Any, Iterable, Sequence
+from typing import Any, Callable, Iterable, Sequence
 
 from tqdm.auto import tqdm
 
 from affgrasp_jax.durable import append_to, write_atomic, write_json
 from affgrasp_jax.errors import MissingDependency
+from affgrasp_jax.train.wandb_log import WandbLog
 
 log = logging.getLogger(__name__)
 
@@ -28,16 +29,24 @@ class MetricsLog:
     """Appends one JSON object per line to ``path``; ``truncate_after(step)`` prepares a resume.
 
     With ``tensorboard_dir``, every numeric value of a record is also a TensorBoard scalar at its
-    ``step`` (event files by ``tensorboardX``, an optional dependency). In a multi-process run only
-    the first process writes (every process logs the same figures).
+    ``step`` (event files by ``tensorboardX``, an optional dependency). ``wandb`` starts the
+    Weights & Biases run (``train.wandb_log.WandbLog``) that every record also goes to, and
+    ``write_tables`` too. In a multi-process run only the first process writes (every process logs
+    the same figures), and only it starts the wandb run.
     """
 
-    def __init__(self, path: str | Path, tensorboard_dir: str | Path | None = None):
+    def __init__(
+        self,
+        path: str | Path,
+        tensorboard_dir: str | Path | None = None,
+        wandb: Callable[[], WandbLog] | None = None,
+    ):
         import jax
 
         self.path = Path(path)
         self.writes = jax.process_index() == 0
         self._events = None
+        self._wandb: WandbLog | None = None
         if self.writes:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             if tensorboard_dir is not None:
@@ -49,6 +58,8 @@ class MetricsLog:
                         "(or turn tensorboard off)"
                     ) from err
                 self._events = SummaryWriter(str(tensorboard_dir))
+            if wandb is not None:
+                self._wandb = wandb()
 
     def truncate_after(self, step: int) -> None:
         """Keeps only the records whose ``step`` is at most ``step`` (those of the restored run)."""
@@ -66,11 +77,25 @@ class MetricsLog:
                 if key != "step" and isinstance(value, (int, float)):
                     self._events.add_scalar(key, value, plain["step"])
             self._events.flush()
+        if self._wandb is not None:
+            self._wandb.log(plain)
+
+    @property
+    def logs_tables(self) -> bool:
+        """Whether ``write_tables`` goes anywhere (a wandb run of this process)."""
+        return self._wandb is not None
+
+    def write_tables(self, step: int, tables: dict[str, list[dict[str, Any]]]) -> None:
+        """Logs ``tables`` (name -> records) to the wandb run as tables at ``step``; nothing without one."""
+        if self._wandb is not None:
+            self._wandb.log_tables(step, tables)
 
     def close(self) -> None:
-        """Closes the event files (the JSONL log needs no closing)."""
+        """Closes the event files and finishes the wandb run (the JSONL log needs no closing)."""
         if self._events is not None:
             self._events.close()
+        if self._wandb is not None:
+            self._wandb.close()
 
 
 def _plain(value: Any) -> Any:

@@ -29,8 +29,8 @@ from affgrasp_jax import config as C
 from affgrasp_jax.data.config import DataConfig
 from affgrasp_jax.data.pipeline import make_dataset
 from affgrasp_jax.data.ragnet import Subset
-from affgrasp_jax.models.hf_checkpoint import read_config
-from affgrasp_jax.models.lora import apply_lora, split_trainable
+from affgrasp_jax.models.hf_checkpoint import add_adapters, read_config
+from affgrasp_jax.models.lora import split_trainable
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 from affgrasp_jax.models.qwen2_5_vl.config import from_hf_config
 from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer, process_images
@@ -62,7 +62,7 @@ def model_config(cfg: PolicyRunConfig) -> Qwen2_5_VLConfig:
 
 
 def build_model(cfg: PolicyRunConfig) -> tuple[Qwen2_5_VLForConditionalGeneration, Any]:
-    """The policy (``cfg.lora`` adapters on, none at rank 0) and its tokenizer."""
+    """The policy (the ``cfg.adapters`` folder's adapters on, else ``cfg.lora``'s, none at rank 0) and its tokenizer."""
     model_cfg = model_config(cfg)
     if cfg.model:
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(cfg.model, config=model_cfg)
@@ -76,7 +76,7 @@ def build_model(cfg: PolicyRunConfig) -> tuple[Qwen2_5_VLForConditionalGeneratio
         raise C.ConfigError(
             f"the tokenizer has {len(tokenizer)} tokens, the model's vocabulary only {model.config.text.vocab_size}"
         )
-    apply_lora(model, cfg.lora, rngs=nnx.Rngs(cfg.seed + 1))
+    add_adapters(model, cfg.lora, cfg.adapters, rngs=nnx.Rngs(cfg.seed + 1))
     return model, tokenizer
 
 
@@ -163,16 +163,27 @@ class PolicyTrainer:
     run of its config. ``rows`` is the number of sequences a step's batch holds (the mesh's data
     axes must divide it); ``prompt_buckets`` the prompt lengths the held-out greedy rollout pads to
     (and the sampling one, for GRPO): a longer prompt is left out of a rollout's batch, counted in
-    ``long_prompts`` and logged.
+    ``long_prompts`` and logged. ``updates_per_step`` optimizer updates make one step (GRPO's
+    ``update.iterations``): the optimizer's schedule runs over ``steps`` x that many updates, its
+    warm-up likewise, and ``schedule`` gives the rate of a step's first update.
     """
 
-    def __init__(self, cfg: PolicyRunConfig, rows: int, prompt_buckets: Sequence[int], mesh: Mesh | None = None):
+    def __init__(
+        self,
+        cfg: PolicyRunConfig,
+        rows: int,
+        prompt_buckets: Sequence[int],
+        mesh: Mesh | None = None,
+        updates_per_step: int = 1,
+    ):
         self.cfg = cfg
         self.mesh = build_mesh(cfg.mesh, rows) if mesh is None else mesh
         model, self.tokenizer = build_model(cfg)
         self.model_config: Qwen2_5_VLConfig = model.config
         self.graphdef, trainable, frozen = split_trainable(model, cfg.train_extra)
-        self.tx, self.schedule = make_optimizer(cfg.optim, cfg.steps)
+        optim = dataclasses.replace(cfg.optim, warmup_steps=cfg.optim.warmup_steps * updates_per_step)
+        self.tx, update_schedule = make_optimizer(optim, cfg.steps * updates_per_step)
+        self.schedule = lambda step: update_schedule(step * updates_per_step)
         self._trainable = place_state(trainable, self.mesh)
         self.frozen = place_state(frozen, self.mesh)
         greedy = for_tokenizer(
@@ -271,7 +282,7 @@ class PolicyTrainer:
             keep = prompts.valid & (np.arange(len(prompts.valid)) + seen < count)
             seen += len(prompts.valid)
             rollout = self.rollout(self.greedy_engine, trainable, prompts, self.base_key)
-            rewards = score(rollout.text, prompts.targets, prompts.image_sizes, cfg.rewards)
+            rewards = score(rollout.text, prompts.targets, prompts.image_sizes, cfg.rewards, prompts.instructions)
             rewards["box_iou"] = answered_box_iou(rollout.text, prompts.targets, cfg.rewards)
             for name, values in rewards.items():
                 totals.setdefault(name, []).append(values[keep])

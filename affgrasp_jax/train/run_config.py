@@ -11,14 +11,18 @@ field only to change its default.
 from __future__ import annotations
 
 import dataclasses
+import math
 import re
 from typing import Literal
 
 from affgrasp_jax import config as C
 from affgrasp_jax.data.config import SynthConfig
+from affgrasp_jax.errors import CheckpointError
+from affgrasp_jax.models.hf_checkpoint import read_adapter_config
 from affgrasp_jax.models.lora import LoraConfig
 from affgrasp_jax.parallel.mesh import MeshConfig, check_no_tensor_axis
 from affgrasp_jax.prompting import SegmentConfig
+from affgrasp_jax.rl.extra_rewards import load_reward
 from affgrasp_jax.rl.rewards import RewardConfig
 from affgrasp_jax.train.loop import LoopConfig
 from affgrasp_jax.train.optim import OptimConfig, check_optim
@@ -36,12 +40,22 @@ class RunConfig(LoopConfig):
     ``+``, pooled; ``eval_subset`` is held out, ``eval_batch_size`` samples a call. ``mesh`` splits
     the batch over ``data`` x ``fsdp`` and shards the trained state over ``fsdp``; it may change on
     resume.
+
+    ``adapters`` is a PEFT adapter folder (``adapter_config.json`` + ``adapter_model.safetensors``:
+    an ``adapters/`` export, or peft's / TRL's ``save_pretrained``) whose LoRA adapters are put on
+    ``model`` and trained further. The folder then sets the adapters: its ``r``, ``lora_alpha``
+    (with ``use_rslora``), ``lora_dropout`` and adapted modules replace ``lora``, which must either
+    be off (``lora.rank=0``) or name the folder's rank and alpha (``lora.target`` and
+    ``lora.dropout`` are not read); another rank or alpha is a ``ConfigError``, and so is a folder
+    whose settings our LoRA layers cannot hold (DoRA, trained biases, ``modules_to_save``, ...).
+    GRPO's KL reference, the adapters switched off, is then ``model`` without the folder's adapters.
     """
 
     steps: int = C.number(1000, ge=1)
     model: str = ""
     model_preset: str = "tiny"
     lora: LoraConfig = dataclasses.field(default_factory=LoraConfig)
+    adapters: str = ""
     train_extra: str = ""
     data_root: str = ""
     synth: SynthConfig = dataclasses.field(default_factory=SynthConfig)
@@ -79,30 +93,50 @@ class PolicyRunConfig(RunConfig):
     export: Literal["merged", "adapters", "both", "none"] = "merged"
 
 
+def check_adapters(cfg: RunConfig) -> None:
+    """Raises ``ConfigError`` when the ``adapters`` folder is not one our LoRA layers hold, or
+    ``cfg.lora`` asks for other adapters than the folder's (see ``RunConfig``)."""
+    if not cfg.adapters:
+        return
+    try:
+        folder = read_adapter_config(cfg.adapters)
+    except CheckpointError as err:
+        raise C.ConfigError(f"adapters: {err}") from err
+    if cfg.lora.rank and (cfg.lora.rank != folder.rank or not math.isclose(cfg.lora.alpha, folder.alpha)):
+        raise C.ConfigError(
+            f"lora.rank={cfg.lora.rank} lora.alpha={cfg.lora.alpha:g} contradict the adapters of {cfg.adapters} "
+            f"(rank {folder.rank}, alpha {folder.alpha:g}), which set the LoRA: set lora.rank=0 or those values"
+        )
+
+
 def check_run(cfg: RunConfig) -> None:
     """Raises ``ConfigError`` naming the first shared field that cannot work: a number out of range,
     a schedule longer than ``steps`` (unchecked while ``steps`` is 0, which a trainer resolves
-    later), nothing to train, a ``train_extra`` that is not a regex, a mesh with a ``tensor`` axis."""
+    later), nothing to train, a ``train_extra`` that is not a regex, an ``adapters`` folder that
+    does not fit (``check_adapters``), a mesh with a ``tensor`` axis."""
     C.check_ranges(cfg)
     if cfg.steps:
         check_optim(cfg.optim, cfg.steps)
-    if not cfg.lora.rank and not cfg.train_extra:
+    if not cfg.lora.rank and not cfg.train_extra and not cfg.adapters:
         raise C.ConfigError(
-            "nothing would train: set lora.rank > 0 or train_extra (a regex of parameter paths; "
-            "full fine-tuning: lora.rank=0 'train_extra=^')"
+            "nothing would train: set lora.rank > 0, adapters (a PEFT folder) or train_extra (a regex of "
+            "parameter paths; full fine-tuning: lora.rank=0 'train_extra=^')"
         )
     try:
         re.compile(cfg.train_extra)
     except re.error as err:
         raise C.ConfigError(f"train_extra is not a regex: {err}") from err
+    check_adapters(cfg)
     check_no_tensor_axis(cfg.mesh)
 
 
 def check_policy_run(cfg: PolicyRunConfig) -> None:
     """``check_run``, then what the policy trainers add: the rewards read the answer keys the
-    prompt asks for, and ``export=adapters`` is refused where other weights train too (they
-    would be missing from the PEFT folder)."""
+    prompt asks for, ``rewards.extra`` names functions that load, and ``export=adapters`` is
+    refused where other weights train too (they would be missing from the PEFT folder)."""
     check_run(cfg)
+    for spec in cfg.rewards.extra:  # a missing module or function fails before the run starts
+        load_reward(spec)
     if cfg.rewards.schema != cfg.segment.schema:
         raise C.ConfigError(
             f"rewards.schema {cfg.rewards.schema!r} must match segment.schema {cfg.segment.schema!r} "

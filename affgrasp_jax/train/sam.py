@@ -45,7 +45,8 @@ from affgrasp_jax.data.ragnet import Subset, open_subset, open_subsets
 from affgrasp_jax.data.sample import LoadedSample
 from affgrasp_jax.data.scoring import score_subset
 from affgrasp_jax.data.synthetic.object_masks import with_object_masks
-from affgrasp_jax.models.lora import LoraConfig, apply_lora, split_trainable
+from affgrasp_jax.models.hf_checkpoint import add_adapters
+from affgrasp_jax.models.lora import LoraConfig, split_trainable
 from affgrasp_jax.models.sam2 import MASK_DECODER_LORA_TARGET, Sam2Config, Sam2Model, lora_target
 from affgrasp_jax.models.sam2.config import for_image_size, read_hf_config
 from affgrasp_jax.models.sam2.losses import LossConfig, mask_iou, sam2_loss, upscale_logits
@@ -177,7 +178,7 @@ def check_config(cfg: SamTrainConfig) -> None:
 
 
 def build_model(cfg: SamTrainConfig) -> Sam2Model:
-    """The SAM 2 to fine-tune, with ``cfg.lora`` adapters, at ``cfg.image_size``."""
+    """The SAM 2 to fine-tune at ``cfg.image_size``, with the ``cfg.adapters`` folder's adapters or ``cfg.lora``'s."""
     if cfg.model:
         base = read_hf_config(cfg.model)
         model_cfg = base if cfg.image_size == base.vision.backbone.image_size else for_image_size(base, cfg.image_size)
@@ -186,7 +187,7 @@ def build_model(cfg: SamTrainConfig) -> Sam2Model:
         model = Sam2Model(
             for_image_size(C.preset(Sam2Config, cfg.model_preset), cfg.image_size), rngs=nnx.Rngs(cfg.seed)
         )
-    apply_lora(model, cfg.lora, rngs=nnx.Rngs(cfg.seed + 1))
+    add_adapters(model, cfg.lora, cfg.adapters, rngs=nnx.Rngs(cfg.seed + 1))
     return model
 
 

@@ -170,7 +170,7 @@ def make_sft_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation) -> S
     def step(
         trainable: nnx.State, opt_state: optax.OptState, frozen: nnx.State, batch: dict[str, Any]
     ) -> tuple[nnx.State, optax.OptState, dict[str, jax.Array]]:
-        weights, _ = micro_batch_weights(batch["completion_mask"], "token_mean")
+        weights, _ = micro_batch_weights(batch["completion_mask"], "dapo")  # the batch's token mean
 
         def accumulate(grads: nnx.State, xs: tuple[dict[str, Any], jax.Array]) -> tuple[nnx.State, tuple]:
             chunk, weight = xs

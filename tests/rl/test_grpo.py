@@ -7,7 +7,14 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from affgrasp_jax.rl.grpo import group_advantages, grpo_loss, kl_k3
+from affgrasp_jax.rl.grpo import (
+    finished_rows,
+    group_advantages,
+    groups_with_spread,
+    grpo_loss,
+    kl_k3,
+    truncation_mask,
+)
 
 REWARDS = np.asarray([1.0, 0.0, 3.0, 2.0, 5.0, 5.0, 5.0, 5.0, 0.5, 2.5, 1.0, 0.0], np.float32)
 
@@ -63,8 +70,11 @@ def test_loss_is_the_clipped_objective_plus_beta_k3_averaged_over_tokens():
     np.testing.assert_allclose(float(metrics["clip_fraction"]), (clipped * m).sum() / m.sum(), rtol=1e-5)
     np.testing.assert_allclose(float(metrics["ratio_mean"]), (ratio * m).sum() / m.sum(), rtol=1e-5)
     # per sequence, then over sequences
-    seq, _ = grpo_loss(logps, old, ref, adv, mask, clip_eps=0.2, beta=0.04, aggregation="seq_mean_token_mean")
+    seq, _ = grpo_loss(logps, old, ref, adv, mask, clip_eps=0.2, beta=0.04, aggregation="grpo")
     np.testing.assert_allclose(float(seq), np.mean((per_token * m).sum(1) / m.sum(1)), rtol=1e-5)
+    # on one batch, TRL's bnpo is the same token mean as its dapo (the default)
+    bnpo, _ = grpo_loss(logps, old, ref, adv, mask, clip_eps=0.2, beta=0.04, aggregation="bnpo")
+    np.testing.assert_allclose(float(bnpo), float(loss), rtol=1e-6)
 
 
 def _objective(ratio, a, low, high):
@@ -142,6 +152,25 @@ def test_bad_loss_inputs_are_named():
         grpo_loss(logps, old, ref, adv, mask, aggregation="sum")
     with pytest.raises(ValueError, match="ratio_level"):
         grpo_loss(logps, old, ref, adv, mask, ratio_level="batch")
+
+
+def test_truncated_completions_are_the_rows_not_ending_in_a_stop_token():
+    stops = (7, 9)
+    ids = jnp.asarray([[3, 7, 0, 0], [3, 4, 5, 6], [9, 0, 0, 0], [0, 0, 0, 0], [3, 4, 5, 9]])
+    lengths = np.asarray([2, 4, 1, 0, 4])
+    mask = jnp.asarray(np.arange(4)[None] < lengths[:, None], jnp.float32)
+    np.testing.assert_array_equal(np.asarray(finished_rows(ids, mask, stops)), [True, False, True, False, True])
+    masked = np.asarray(truncation_mask(ids, mask, stops))
+    np.testing.assert_array_equal(masked, np.asarray(mask) * np.asarray([1, 0, 1, 0, 1])[:, None])
+    jitted = jax.jit(truncation_mask, static_argnums=2)
+    np.testing.assert_array_equal(np.asarray(jitted(ids, mask, stops)), masked)
+
+
+def test_groups_with_spread_are_those_whose_rewards_differ():
+    np.testing.assert_array_equal(np.asarray(groups_with_spread(REWARDS, 4)), [True, False, True])
+    np.testing.assert_array_equal(np.asarray(groups_with_spread(REWARDS, 2)), [True, True, False, False, True, True])
+    with pytest.raises(ValueError, match="groups of 5"):
+        groups_with_spread(REWARDS, 5)
 
 
 # A toy policy whose expected reward is known in closed form: a softmax over 5 answers of fixed

@@ -395,7 +395,7 @@ def test_micro_batches_accumulate_the_full_batch_gradient(model, first_rollout, 
     assert min(jax.tree.leaves(largest)) > 1e-4  # every adapter matrix, A and B, has a gradient
 
 
-@pytest.mark.parametrize("aggregation", ["token_mean", "seq_mean_token_mean", "dr_grpo"])
+@pytest.mark.parametrize("aggregation", ["dapo", "grpo", "dr_grpo"])
 def test_weighted_chunk_losses_sum_to_the_full_loss(aggregation):
     rs = np.random.RandomState(6)
     logps = jnp.asarray(-rs.rand(8, 5).astype(np.float32))
@@ -413,6 +413,15 @@ def test_weighted_chunk_losses_sum_to_the_full_loss(aggregation):
     assert float(sum(w * loss for w, (loss, _) in zip(loss_w, parts))) == pytest.approx(float(full), rel=1e-5)
     for name, value in full_metrics.items():
         assert float(sum(w * m[name] for w, (_, m) in zip(token_w, parts))) == pytest.approx(float(value), rel=1e-5)
+
+
+def test_bnpo_over_micro_batches_averages_the_chunks_token_means():
+    """TRL's bnpo normalises each accumulated chunk by its own tokens; dapo by the whole batch's."""
+    mask = jnp.asarray(np.arange(5)[None] < np.asarray([1, 1, 5, 5])[:, None], jnp.float32).reshape(2, 2, 5)
+    bnpo, _ = micro_batch_weights(mask, "bnpo")
+    dapo, _ = micro_batch_weights(mask, "dapo")
+    np.testing.assert_allclose(np.asarray(bnpo), [0.5, 0.5])
+    np.testing.assert_allclose(np.asarray(dapo), [2 / 12, 10 / 12], rtol=1e-6)
 
 
 @pytest.fixture(scope="module")

@@ -6,6 +6,7 @@ subprocess of the real command.
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import json
 import os
@@ -17,6 +18,7 @@ from pathlib import Path
 
 import jax
 import numpy as np
+import optax
 import pytest
 
 from affgrasp_jax import config as C
@@ -215,6 +217,62 @@ def test_prompts_longer_than_the_largest_bucket_become_counted_placeholders(trai
     kept = trainer.chat_batch(batch, subset, rollout=False)
     np.testing.assert_array_equal(kept.valid, np.asarray(batch["valid"], bool))
     assert trainer.long_prompts == int(too_long.sum())
+
+
+def test_dynamic_sampling_several_updates_and_truncation_masking(trainer, synth_root, monkeypatch):
+    """The three act on the host around the shared compiled programs (a copy of the trainer with
+    the options on): groups without reward spread are refilled from the next prompts, each rollout
+    gets ``iterations`` optimizer updates, and cut-off completions leave the loss."""
+    from affgrasp_jax.data.ragnet import open_subset
+    from affgrasp_jax.rl.grpo import truncation_mask
+    from affgrasp_jax.rl.rewards import score
+    from affgrasp_jax.train import grpo as grpo_module
+    from affgrasp_jax.train.dynamic_sampling import DynamicSamplingConfig
+    from affgrasp_jax.train.policy import train_batches
+
+    update = dataclasses.replace(trainer.cfg.update, iterations=2, mask_truncated=True)
+    variant = copy.copy(trainer)
+    variant.cfg = dataclasses.replace(
+        trainer.cfg, update=update, dynamic_sampling=DynamicSamplingConfig(enable=True, max_refills=2)
+    )
+
+    def first_group_spreads(texts, targets, sizes, cfg, prompts=None):  # only each rollout's first group has spread
+        rewards = score(texts, targets, sizes, cfg)
+        rewards["total"] = np.where(np.arange(len(texts)) == 0, 1.0, 0.0)
+        return rewards
+
+    monkeypatch.setattr(grpo_module, "score", first_group_spreads)
+    updates = []
+
+    def recording(trainable, opt_state, frozen, batch, reference):
+        updates.append(np.asarray(batch["completion_mask"]))
+        return trainer.update(trainable, opt_state, frozen, batch, reference)
+
+    variant.update = recording
+    subset = open_subset(synth_root, "synth_train")
+    batches = train_batches(subset, trainer.cfg.segment, steps=4, batch_size=trainer.cfg.prompts_per_step, seed=0)
+    drawn = []
+
+    def refill():
+        drawn.append(variant.chat_batch(next(batches), subset))
+        return drawn[-1]
+
+    first = variant.chat_batch(next(batches), subset)
+    state, metrics = variant.iteration(trainer.initial_state(), first, 1, refill=refill)
+    assert len(drawn) == 2 and metrics["dynamic/refills"] == 2.0
+    assert metrics["dynamic/placeholder_groups"] == trainer.cfg.prompts_per_step - 3
+    assert len(updates) == 2 and "ratio_mean_last" in metrics and metrics["skipped"] == 0.0
+    counts = [int(c) for _, c in optax.tree_utils.tree_get_all_with_path(state["opt_state"], "count")]
+    assert counts and all(c == 2 for c in counts)
+    # the update saw the three groups with spread, then placeholders; cut-off rows are masked out
+    group, mask = trainer.group, updates[0][0]
+    assert mask[3 * group :].sum() == 0
+    rollout = variant.scored_rollout(
+        trainer.initial_state()["trainable"], first, jax.random.fold_in(trainer.base_key, 1)
+    )
+    ids, full = np.asarray(rollout.rollout.completion_ids), np.asarray(rollout.rollout.completion_mask)
+    want = np.asarray(truncation_mask(ids, full, trainer.sampler.stop_token_ids))
+    np.testing.assert_array_equal(mask[:group], want[:group])
 
 
 def test_greedy_sampling_is_refused(synth_root):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from affgrasp_jax.train.metrics import MetricsLog, StepTimer, plot_curves, progress, read_metrics
+from tests.helpers.tensorboard_events import read_scalars
 
 
 def test_metrics_log_appends_and_truncates_for_a_resume(tmp_path):
@@ -50,22 +51,12 @@ def test_progress_bar_starts_part_way():
 
 
 def test_metrics_log_writes_tensorboard_scalars(tmp_path):
-    import struct
-
-    event_pb2 = pytest.importorskip("tensorboardX.proto.event_pb2")
+    pytest.importorskip("tensorboardX")
     log = MetricsLog(tmp_path / "metrics.jsonl", tensorboard_dir=tmp_path / "tb")
     for step in (1, 2):
         log.write({"step": step, "loss": 1.0 / step, "reward/accuracy": 0.25 * step, "note": "text is not a scalar"})
     log.close()
-    scalars = []
-    for path in (tmp_path / "tb").iterdir():
-        data = path.read_bytes()
-        while data:  # TFRecord framing: length, its CRC, the payload, its CRC
-            (length,) = struct.unpack("<Q", data[:8])
-            event = event_pb2.Event.FromString(data[12 : 12 + length])
-            scalars += [(event.step, value.tag, value.simple_value) for value in event.summary.value]
-            data = data[16 + length :]
-    assert sorted(scalars) == [
+    assert read_scalars(tmp_path / "tb") == [
         (1, "loss", 1.0),
         (1, "reward/accuracy", 0.25),
         (2, "loss", 0.5),

@@ -36,11 +36,12 @@ from affgrasp_jax.train.sam import (
     train_sam,
 )
 from tests.helpers.exported import assert_export_is_the_runs_model
+from tests.helpers.tensorboard_events import read_scalars
 
 
 @pytest.fixture(scope="module")
 def cfg(synth_root) -> SamTrainConfig:
-    return dataclasses.replace(C.preset(SamTrainConfig, "tiny"), data_root=str(synth_root))
+    return dataclasses.replace(C.preset(SamTrainConfig, "tiny"), data_root=str(synth_root), tensorboard=True)
 
 
 @pytest.fixture(scope="module")
@@ -251,6 +252,16 @@ def test_run_writes_metrics_curves_eval_and_config(full_run, cfg):
     assert C.from_dict(SamTrainConfig, C.load_file(out / "checkpoints" / "config.yaml")) == cfg
 
 
+def test_run_writes_its_metrics_as_tensorboard_scalars(full_run):
+    out, _ = full_run
+    records = read_metrics(out / "metrics.jsonl")
+    scalars = {(step, tag): value for step, tag, value in read_scalars(out / "tensorboard")}
+    assert {step for step, _ in scalars} == {r["step"] for r in records}
+    for record in records:
+        for key in ("loss", "loss_dice", "train_iou", "lr", "skipped_steps"):
+            assert scalars[record["step"], key] == pytest.approx(record[key], rel=1e-6), key
+
+
 def test_resume_equals_an_uninterrupted_run_bit_for_bit(full_run, cfg, trainer, tmp_path):
     out, _ = full_run
     stopped = train_sam(cfg, tmp_path, stop_after=cfg.checkpoint_every, trainer=trainer)
@@ -274,8 +285,8 @@ def _without_time(records):
 
 def test_resuming_with_another_config_is_refused(full_run, cfg):
     out, _ = full_run
-    with pytest.raises(C.ConfigError, match="another config .*steps"):
-        train_sam(dataclasses.replace(cfg, steps=cfg.steps + 1), out)
+    with pytest.raises(C.ConfigError, match="another config .*seed"):
+        train_sam(dataclasses.replace(cfg, seed=cfg.seed + 1), out)
 
 
 def test_a_corrupt_checkpoint_is_a_clear_error(cfg, trainer, tmp_path):

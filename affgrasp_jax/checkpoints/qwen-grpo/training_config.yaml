@@ -43,7 +43,7 @@ rewards: {schema: paper, single_object: true, answer_format: schema, max_items: 
   point_distance: l1, point_in_box: false, strict_items: false, w_thinking_format: 1.0,
   w_answer_format: 1.0, w_accuracy: 1.0, w_non_repeat: 1.0, w_affordance: 0.0}
 advantages: {std: unbiased, scale: group, eps: 1.0e-06}
-update: {clip_eps: 0.2, beta: 0.04, entropy_coeff: 0.0, aggregation: token_mean, micro_batches: 1,
+update: {clip_eps: 0.2, beta: 0.04, entropy_coeff: 0.0, aggregation: dapo, micro_batches: 1,
   temperature: 0.5}
 prompts_per_step: 16
 steps: 100

@@ -11,6 +11,7 @@ from flax import nnx
 from jax.sharding import Mesh
 
 from affgrasp_jax.config import preset
+from affgrasp_jax.models.lora import merge
 from affgrasp_jax.models.qwen2_5_vl.modeling import Qwen2_5_VLForConditionalGeneration
 from affgrasp_jax.models.qwen2_5_vl.processing import (
     ImageProcessorConfig,
@@ -56,9 +57,15 @@ class QwenResponder:
         self.state = state if self.mesh is None else place_state(state, self.mesh)
 
     @classmethod
-    def from_pretrained(cls, folder: str | Path, config: SegmentConfig, mesh: Mesh | None = None) -> "QwenResponder":
-        """The model and tokenizer (with its chat template) of a checkpoint folder, on ``mesh`` if given."""
+    def from_pretrained(
+        cls, folder: str | Path, config: SegmentConfig, mesh: Mesh | None = None, adapters: str | Path = ""
+    ) -> "QwenResponder":
+        """The model and tokenizer (with its chat template) of a checkpoint folder, on ``mesh`` if given;
+        ``adapters``, a PEFT folder, puts its LoRA adapters on the model, merged into the kernels."""
         model = Qwen2_5_VLForConditionalGeneration.from_pretrained(folder, dtype=config.dtype)
+        if adapters:
+            model.load_adapters(adapters)
+            merge(model)
         return cls(model, load_tokenizer(folder), config, mesh)
 
     def __call__(self, images: Sequence[np.ndarray], texts: Sequence[str]) -> list[str]:
