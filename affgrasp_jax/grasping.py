@@ -22,6 +22,7 @@ from affgrasp_jax.data.synthetic import SyntheticScene, target_scene, write_scen
 from affgrasp_jax.grasp import GraspConfig, GraspError, GraspResult, grasp_scene, render_grasp_view, write_png
 from affgrasp_jax.grasp.candidates import load_candidates
 from affgrasp_jax.grasp.cloud import check_intrinsics, check_rigid
+from affgrasp_jax.grasp.compare import SceneJudge
 from affgrasp_jax.grasp.files import read_depth, read_matrix
 from affgrasp_jax.prompting import SegmentConfig
 from affgrasp_jax.segmentation import Segmenter, SegmentResult, write_result
@@ -41,7 +42,9 @@ class GraspRunConfig:
     ``candidates`` imports grasps (graspnetAPI ``.npy`` or Contact-GraspNet ``.npz``) given in
     ``candidates_frame``; without them the built-in sampler proposes candidates. An image (depth,
     colour, mask) whose header declares more than ``max_image_pixels`` pixels is refused before it
-    is decoded.
+    is decoded. On a synthetic scene, whose geometry is known, the ranked grasps are judged by
+    ``judge`` (``physics``: executed in MuJoCo; ``geometric``: the jaws' volumes against the solids;
+    ``none``), and ``grasp.json`` records each one's outcome.
     """
 
     rgb: str | None = None
@@ -59,6 +62,7 @@ class GraspRunConfig:
     scene_seed: int = 0
     grasp: GraspConfig = dataclasses.field(default_factory=GraspConfig)
     max_image_pixels: int = number(MAX_IMAGE_PIXELS, ge=1)
+    judge: Literal["physics", "geometric", "none"] = "physics"
 
 
 # One run preset per geometry preset (default, fast, affordancenet).
@@ -206,9 +210,18 @@ def run_grasp(cfg: GraspRunConfig, view: GraspView, out: str | Path, segmenter: 
         files["segment"], files["segment_mask"] = write_result(segmentation, out, instruction=cfg.instruction)
         mask = segmentation.mask
     result, candidates = select_grasps(view, mask, cfg.grasp, cfg.candidates, cfg.candidates_frame)
+    summary = result.to_dict()
+    if view.scene is not None and cfg.judge != "none":
+        shown = result.grasps[: len(summary["grasps"])]
+        reasons = SceneJudge(view.scene, cfg.judge, cfg.grasp).reasons(shown)
+        summary["judge"] = cfg.judge
+        for row, reason in zip(summary["grasps"], reasons):
+            row["outcome"] = str(reason)
+        if summary["best"] is not None:
+            summary["best"]["outcome"] = str(reasons[0])
     out.mkdir(parents=True, exist_ok=True)
     files["grasp"] = out / "grasp.json"
-    files["grasp"].write_text(json.dumps(result.to_dict(), indent=2) + "\n")
+    files["grasp"].write_text(json.dumps(summary, indent=2) + "\n")
     files["view"] = write_png(out / "grasp.png", render_grasp_view(view.rgb, view.K, mask, result.grasps, view.E))
     return GraspRun(result, segmentation, candidates, files)
 

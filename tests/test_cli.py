@@ -349,6 +349,9 @@ def test_grasp_synthetic_default_then_the_same_scene_from_files(tmp_path):
     assert main(["grasp", "--preset", "fast", "--out", str(synthetic)]) == 0
     report = json.loads((synthetic / "grasp.json").read_text())
     assert report["status"] == "ok" and report["best"]["iou"] > 0
+    # the synthetic scene's geometry is known: each listed grasp is executed in MuJoCo
+    assert report["judge"] == "physics" and report["best"]["outcome"] == report["grasps"][0]["outcome"]
+    assert {g["outcome"] for g in report["grasps"]} <= {"success", "collides", "empty", "wrong_part", "dropped"}
     view = cv2.imread(str(synthetic / "grasp.png"))
     assert view.shape == (480, 640, 3)
 
@@ -380,6 +383,7 @@ def test_grasp_synthetic_default_then_the_same_scene_from_files(tmp_path):
     again = json.loads((from_files / "grasp.json").read_text())
     np.testing.assert_allclose(again["best"]["pose"], report["best"]["pose"], atol=1e-6)
     assert again["counts"] == report["counts"]
+    assert "judge" not in again  # files alone carry no geometry to judge against
 
 
 def _candidates_of(report, path):

@@ -105,12 +105,15 @@ def test_grasps_compare_both_orders_on_the_predicted_and_the_true_masks(tiny_dem
     _, out, report = tiny_demo
     grasp = report["grasp"]
     assert grasp["scenes"] == 2 and set(grasp["orders"]) == set(grasp["true_masks"]) == {"paper", "affordancenet"}
+    assert grasp["judge"] == "physics" and "dropped" in grasp["true_masks"]["paper"]["outcomes"]
     for orders in (grasp["orders"], grasp["true_masks"]):
         for row in orders.values():
             assert sum(row["outcomes"].values()) == 2 and row["successes"] == row["outcomes"]["success"]
     # the models' masks are empty (nothing parsed): no order finds a grasp on them
     assert all(row["outcomes"]["no_grasp"] == 2 for row in grasp["orders"].values())
     assert len(grasp["views"]) == 2 and all(Path(p).stat().st_size > 0 for p in grasp["views"])
+    # the paper order's grasps on the true masks, executed: one strip of the phases per scene drawn
+    assert len(grasp["executions"]) == 2 and all(Path(p).stat().st_size > 0 for p in grasp["executions"])
 
 
 def test_the_summary_is_the_table_the_report_holds(tiny_demo):

@@ -7,6 +7,7 @@ from typing import Literal
 
 from affgrasp_jax import config as C
 from affgrasp_jax.data.config import SynthConfig
+from affgrasp_jax.grasp.compare import Judge
 from affgrasp_jax.grasp.config import GraspConfig
 from affgrasp_jax.parallel.mesh import MeshConfig
 from affgrasp_jax.prompting import SegmentConfig
@@ -34,7 +35,8 @@ class DemoConfig:
     SAM 2 base; a stage not retrained still runs ``grpo_check_steps`` GRPO steps from the SFT
     model, to show the trainer at work (0: none). The models answer as ``segment`` says.
     ``eval_limit`` > 0 scores only the first samples of each subset. ``grasp_scenes`` scenes of
-    ``synth_val_seen`` are grasped in both candidate orders with ``grasp``'s geometry.
+    ``synth_val_seen`` are grasped in both candidate orders with ``grasp``'s geometry and judged by
+    ``grasp_judge`` (``physics``: executed in MuJoCo; ``geometric``: the jaws' volumes).
     """
 
     synth: SynthConfig = dataclasses.field(default_factory=lambda: C.preset(SynthConfig, "demo"))
@@ -54,7 +56,8 @@ class DemoConfig:
     eval_limit: int = C.number(0, ge=0)
     subsets: tuple[str, ...] = ("synth_val_seen", "synth_val_novel", "synth_easy", "synth_hard")
     grasp_scenes: int = C.number(16, ge=0)
-    grasp: GraspConfig = dataclasses.field(default_factory=lambda: C.preset(GraspConfig, "fast"))
+    grasp: GraspConfig = dataclasses.field(default_factory=GraspConfig)
+    grasp_judge: Judge = "physics"
     seed: int = 0
     mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)
 

@@ -2,8 +2,11 @@
 
 The scenes are the first ``DemoConfig.grasp_scenes`` samples of ``synth_val_seen``, re-rendered
 (``data.synthetic.scene_of``) for the geometry their files do not keep, so each chosen grasp is
-judged against the true parts (``grasp.success``). Both orders run on the masks the last ablation
-row predicted, and again on the true masks (what the orders do with a perfect segmenter).
+judged against the true parts by ``DemoConfig.grasp_judge`` (``grasp.physics`` executes it in MuJoCo).
+Both orders run on the masks the last ablation
+row predicted, and again on the true masks (what the orders do with a perfect segmenter). The first
+scenes are drawn (``views/``): the mask, boxes and points and the chosen grasp, and that grasp
+on the true part mask executed in MuJoCo, phase by phase (``*_executed.png``).
 """
 
 from __future__ import annotations
@@ -20,6 +23,9 @@ from affgrasp_jax.data.sample import AffordanceSample, read_mask
 from affgrasp_jax.data.synthetic import scene_of
 from affgrasp_jax.eval.evaluate import MASKS_DIR, SAMPLES_DIR, read_records
 from affgrasp_jax.grasp.compare import compare_orders
+from affgrasp_jax.grasp.filtering import Gripper
+from affgrasp_jax.grasp.physics import PhysicsJudge
+from affgrasp_jax.grasp.physics_view import execution_strip
 from affgrasp_jax.grasp.pipeline import grasp_scene
 from affgrasp_jax.grasp.view import render_grasp_view, write_png
 
@@ -44,19 +50,27 @@ def grasp_rows(cfg: Any, data: Path, eval_dir: Path, views: Path) -> dict[str, A
     samples = open_subset(data, SUBSET).samples[: cfg.grasp_scenes]
     scenes = [scene_of(cfg.synth, SPLIT, sample_index(s)) for s in samples]
     masks = [predicted_mask(eval_dir, s, scene.target_mask.shape) for s, scene in zip(samples, scenes)]
-    predicted = compare_orders(scenes, masks=masks, cfg=cfg.grasp)
-    truth = compare_orders(scenes, cfg=cfg.grasp)
+    predicted = compare_orders(scenes, masks=masks, cfg=cfg.grasp, judge=cfg.grasp_judge)
+    truth = compare_orders(scenes, cfg=cfg.grasp, judge=cfg.grasp_judge)
     records = {r["id"]: r for r in read_records(eval_dir / SAMPLES_DIR / f"{SUBSET}.jsonl")}
+    shown = list(zip(samples, scenes, masks))[:VIEWS]
     drawn = [
         write_view(views / f"{s.sample_id}.png", scene, mask, records.get(s.sample_id), cfg.grasp)
-        for s, scene, mask in list(zip(samples, scenes, masks))[:VIEWS]
+        for s, scene, mask in shown
+    ]
+    executed = [
+        path
+        for s, scene, _ in shown
+        if (path := write_execution(views / f"{s.sample_id}_executed.png", scene, cfg.grasp)) is not None
     ]
     return {
+        "judge": cfg.grasp_judge,
         "scenes": len(scenes),
         "orders": predicted["orders"],
         "true_masks": truth["orders"],
         "per_scene": predicted["per_scene"],
         "views": [str(p) for p in drawn],
+        "executions": [str(p) for p in executed],
     }
 
 
@@ -84,3 +98,17 @@ def write_view(path: Path, scene: Any, mask: np.ndarray, record: dict[str, Any] 
     scale = max(1, 336 // max(image.shape[:2]))  # small images are enlarged to be seen
     image = cv2.resize(image, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
     return write_png(path, image)
+
+
+def write_execution(path: Path, scene: Any, grasp_cfg: Any) -> Path | None:
+    """The paper order's chosen grasp on the true part mask executed in MuJoCo, its phases in one
+    strip (``grasp.physics_view``); ``None`` when the order finds no grasp."""
+    mask = scene.target_mask
+    result = grasp_scene(scene.depth, scene.K, mask, scene.E, cfg=dataclasses.replace(grasp_cfg, mode="paper"))
+    if result.status != "ok":
+        return None
+    gripper = Gripper(grasp_cfg.finger_width, grasp_cfg.finger_length, grasp_cfg.approach_dist)
+    judge = PhysicsJudge(scene, gripper, grasp_cfg.grasp_height)
+    g = result.grasps
+    strip, _ = execution_strip(judge, g.rotation_matrices[0], g.translations[0], g.widths[0], g.depths[0])
+    return write_png(path, strip)

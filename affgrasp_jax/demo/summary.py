@@ -83,7 +83,13 @@ def grasp_table(grasp: dict[str, Any]) -> list[str]:
     if not grasp:
         return ["No grasps were run (grasp_scenes=0)."]
     reasons = list(next(iter(grasp["orders"].values()))["failures"])
-    lines = ["| masks | order | success | " + " | ".join(reasons) + " |", "|" + " --- |" * (len(reasons) + 3)]
+    judged = {"physics": "executed in MuJoCo (grasp.physics)", "geometric": "the jaws' volumes (grasp.success)"}
+    lines = [
+        f"Each order's chosen grasp, judged by {grasp['judge']}: {judged[grasp['judge']]}.",
+        "",
+        "| masks | order | success | " + " | ".join(reasons) + " |",
+        "|" + " --- |" * (len(reasons) + 3),
+    ]
     for masks, orders in (("predicted", grasp["orders"]), ("true", grasp["true_masks"])):
         for order, row in orders.items():
             lines.append(

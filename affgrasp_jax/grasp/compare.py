@@ -3,28 +3,74 @@
 On each scene both orders of :func:`~affgrasp_jax.grasp.pipeline.grasp_scene` run on the same
 mask: ``"paper"`` (candidates from the whole scene, then the mask's 3D IoU) and
 ``"affordancenet"`` (the cloud cropped by the mask first). Each order's top-ranked grasp is
-judged by :func:`~affgrasp_jax.grasp.success.grasp_success`; an order that returns no grasp
-fails that scene with the reason ``"no_grasp"``.
+judged by ``judge``: ``"physics"`` executes it in MuJoCo (:mod:`affgrasp_jax.grasp.physics`: lifted
+and held by the target part), ``"geometric"`` checks the jaws' volumes against the exact solids
+(:func:`~affgrasp_jax.grasp.success.grasp_success`); an order that returns no grasp fails that
+scene with the reason ``"no_grasp"``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import time
-from typing import Sequence
+from typing import Literal, Sequence
 
 import numpy as np
 
 from affgrasp_jax.data.synthetic.catalogue import CLASSES
 from affgrasp_jax.data.synthetic.scene import SyntheticScene, render_scene
+from affgrasp_jax.grasp.candidates import GraspGroup
 from affgrasp_jax.grasp.config import GraspConfig
 from affgrasp_jax.grasp.filtering import Gripper
+from affgrasp_jax.grasp.physics import PHYSICS_REASONS, PhysicsCriteria, PhysicsJudge
 from affgrasp_jax.grasp.pipeline import grasp_scene
 from affgrasp_jax.grasp.success import REASONS, SuccessCriteria, grasp_success, ground_truth_cloud
 
 MODES = ("paper", "affordancenet")
-OUTCOMES = REASONS + ("no_grasp",)
-FAILURES = OUTCOMES[1:]
+Judge = Literal["physics", "geometric"]
+JUDGES: tuple[str, ...] = ("physics", "geometric")
+
+
+def wilson_interval(successes: int, trials: int, z: float = 1.96) -> tuple[float, float]:
+    """The Wilson score interval of a success rate (95 % at ``z`` 1.96); ``(0, 1)`` without trials."""
+    if trials == 0:
+        return 0.0, 1.0
+    p = successes / trials
+    centre = (p + z * z / (2 * trials)) / (1 + z * z / trials)
+    half = z * np.sqrt(p * (1 - p) / trials + z * z / (4 * trials * trials)) / (1 + z * z / trials)
+    return max(0.0, float(centre - half)), min(1.0, float(centre + half))
+
+
+def outcomes(judge: Judge) -> tuple[str, ...]:
+    """A judge's outcomes, success first, then its failure reasons and ``no_grasp``."""
+    return (PHYSICS_REASONS if judge == "physics" else REASONS) + ("no_grasp",)
+
+
+class SceneJudge:
+    """One scene's judge of ranked grasps: the reason of each, by ``judge``'s rules."""
+
+    def __init__(
+        self,
+        scene: SyntheticScene,
+        judge: Judge,
+        cfg: GraspConfig,
+        criteria: SuccessCriteria = SuccessCriteria(),
+        physics: PhysicsCriteria = PhysicsCriteria(),
+    ):
+        if judge not in JUDGES:
+            raise ValueError(f"judge must be one of {', '.join(JUDGES)}, got {judge!r}")
+        self.scene, self.judge, self.criteria = scene, judge, criteria
+        self.gripper = Gripper(cfg.finger_width, cfg.finger_length, cfg.approach_dist)
+        if judge == "physics":
+            self._physics = PhysicsJudge(scene, self.gripper, cfg.grasp_height, physics)
+        else:
+            self._cloud = ground_truth_cloud(scene, criteria)
+
+    def reasons(self, grasps: GraspGroup) -> np.ndarray:
+        """The outcome of every world-frame grasp of ``grasps``."""
+        if self.judge == "physics":
+            return self._physics.judge(grasps).reasons
+        return grasp_success(self.scene, grasps, self.criteria, self.gripper, self._cloud).reasons
 
 
 def synthetic_scenes(
@@ -46,8 +92,10 @@ def compare_orders(
     masks: Sequence[np.ndarray | None] | None = None,
     cfg: GraspConfig = GraspConfig(),
     criteria: SuccessCriteria = SuccessCriteria(),
+    judge: Judge = "physics",
+    physics: PhysicsCriteria = PhysicsCriteria(),
 ) -> dict:
-    """Success of each order's best grasp over ``scenes`` (a count to render, or the scenes).
+    """Success of each order's best grasp over ``scenes`` (a count to render, or the scenes), by ``judge``.
 
     ``masks[i]`` (default: each scene's ground-truth ``target_mask``) is what both orders get
     on scene ``i``; success is always judged against the scene's true target part. ``cfg``
@@ -56,20 +104,20 @@ def compare_orders(
     included) and of each failure (``failures``), the scenes with no grasp, the rate at which
     any returned grasp succeeds (affordancenet's order returns more grasps: not a like-for-like
     figure) and seconds; then one row per scene. Keys starting with ``seconds`` are timings,
-    the rest is deterministic.
+    the rest is deterministic. ``judge`` names the judge in the report.
     """
     if isinstance(scenes, int):
         scenes = synthetic_scenes(scenes, width, height, seed, classes)
     scenes = list(scenes)
     if masks is not None and len(masks) != len(scenes):
         raise ValueError(f"got {len(masks)} masks for {len(scenes)} scenes")
-    gripper = Gripper(cfg.finger_width, cfg.finger_length, cfg.approach_dist)
-    orders = {mode: {"reasons": [], "any_success": 0, "seconds": 0.0} for mode in MODES}
+    names = outcomes(judge)
+    orders = {mode: {"reasons": [], "any_success": 0, "seconds": 0.0, "judge_seconds": 0.0} for mode in MODES}
     rows = []
     start = time.perf_counter()
     for index, scene in enumerate(scenes):
         mask = scene.target_mask if masks is None or masks[index] is None else masks[index]
-        cloud = ground_truth_cloud(scene, criteria)
+        judged = SceneJudge(scene, judge, cfg, criteria, physics)
         row = {
             "index": index,
             "class": scene.target.object_class,
@@ -83,8 +131,10 @@ def compare_orders(
             if result.status != "ok":
                 reason, any_success = "no_grasp", False
             else:
-                outcome = grasp_success(scene, result, criteria, gripper, cloud)
-                reason, any_success = str(outcome.reasons[0]), bool(outcome.success.any())
+                tick = time.perf_counter()
+                reasons = judged.reasons(result.grasps)
+                orders[mode]["judge_seconds"] += time.perf_counter() - tick
+                reason, any_success = str(reasons[0]), bool((reasons == "success").any())
             orders[mode]["reasons"].append(reason)
             orders[mode]["any_success"] += any_success
             row[mode] = reason
@@ -92,6 +142,7 @@ def compare_orders(
     elapsed = time.perf_counter() - start
     n = max(len(scenes), 1)
     report = {
+        "judge": judge,
         "scenes": len(scenes),
         "image_size": list(scenes[0].depth.shape[::-1]) if scenes else None,
         "orders": {},
@@ -103,30 +154,37 @@ def compare_orders(
         report["orders"][mode] = {
             "success_rate": float(np.mean(reasons == "success")) if len(reasons) else 0.0,
             "successes": int(np.sum(reasons == "success")),
-            "outcomes": {reason: int(np.sum(reasons == reason)) for reason in OUTCOMES},
-            "failures": {reason: int(np.sum(reasons == reason)) for reason in FAILURES},
+            "success_interval": list(wilson_interval(int(np.sum(reasons == "success")), len(reasons))),
+            "outcomes": {reason: int(np.sum(reasons == reason)) for reason in names},
+            "failures": {reason: int(np.sum(reasons == reason)) for reason in names[1:]},
             "no_grasp_scenes": np.flatnonzero(reasons == "no_grasp").tolist(),
             "any_success_rate": state["any_success"] / n,
             "seconds_per_scene": state["seconds"] / n,
+            "seconds_judging_per_scene": state["judge_seconds"] / n,
         }
     return report
 
 
 def format_comparison(report: dict) -> str:
     """The per-order figures of a :func:`compare_orders` report as a plain-text table."""
-    header = ["order", "success", "any grasp ok", *FAILURES, "s/scene"]
+    failures = list(next(iter(report["orders"].values()))["failures"])
+    header = ["order", "success", "95% interval", "any grasp ok", *failures, "s/scene"]
     lines = [header]
     for mode, figures in report["orders"].items():
         lines.append(
             [
                 mode,
                 f"{figures['success_rate']:.2f}",
+                "{:.2f}-{:.2f}".format(*figures["success_interval"]),
                 f"{figures['any_success_rate']:.2f}",
-                *(str(figures["failures"][r]) for r in FAILURES),
+                *(str(figures["failures"][r]) for r in failures),
                 f"{figures['seconds_per_scene']:.2f}",
             ]
         )
     widths = [max(len(line[k]) for line in lines) for k in range(len(header))]
     size = "x".join(map(str, report["image_size"] or []))
-    title = f"{report['scenes']} scenes at {size}, {report['seconds_per_scene']:.2f} s per scene in all"
+    title = (
+        f"{report['scenes']} scenes at {size}, judged by {report['judge']}, "
+        f"{report['seconds_per_scene']:.2f} s per scene in all"
+    )
     return "\n".join([title] + ["  ".join(c.ljust(w) for c, w in zip(line, widths)) for line in lines])

@@ -31,12 +31,15 @@ class GraspConfig:
     max_width: float = 0.1
     mask_erode_px: int = 0  # shrink the mask first, away from depth edges that mix in background
     min_iou: float = 0.0  # keep grasps whose closing-volume IoU with the target exceeds this
-    top_k: int = 10  # then the top-K of those by IoU
+    top_k: int = 40  # then the top-K of those by IoU
+    # what orders the survivors (and NMS): the grasp score, or the score times the share of what
+    # lies between the jaws that is the target ("purity": fewer closes on a neighbouring part)
+    rank: Literal["score", "purity"] = "purity"
     nms_translation: float = 0.03
     nms_rotation_deg: float = 30.0
     num_seeds: int = 1500  # sampler: surface points that seed grasps
     num_angles: int = 8  # closing directions per seed (22.5 degrees apart: clear of the NMS angle)
-    grasp_depths: tuple[float, ...] = (0.01, 0.02, 0.03)
+    grasp_depths: tuple[float, ...] = (0.01, 0.02, 0.03, 0.04)
     grasp_height: float = 0.02
     width_margin: float = 0.005  # clearance added on each side of the part between the jaws
     normal_radius: float = 0.015  # neighbourhood of the normal estimate
@@ -57,6 +60,8 @@ class GraspConfig:
         for name in positive:
             if not getattr(self, name) > 0:
                 raise ConfigError(f"GraspConfig.{name} must be positive, got {getattr(self, name)}")
+        if self.rank not in ("score", "purity"):
+            raise ConfigError(f"GraspConfig.rank must be score or purity, got {self.rank!r}")
         if not 0 <= self.min_width <= self.max_width:
             raise ConfigError(f"GraspConfig needs 0 <= min_width <= max_width, got {self.min_width}, {self.max_width}")
         for name in ("top_k", "num_seeds", "num_angles", "min_support"):

@@ -177,6 +177,10 @@ def grasp_cloud(
         counts["iou_above_min"] = int((iou > cfg.min_iou).sum())
         stages.append("iou_above_min")
         stage("top_k", top_k_by_iou(iou, cfg.top_k, cfg.min_iou))
+    if cfg.rank == "purity":
+        held = gripper_counts(grasps, cloud, cloud_target, gripper)
+        grasps = GraspGroup(grasps.array.copy())
+        grasps.array[:, 0] *= held.closing_target / np.maximum(held.closing, 1)
     stage("after_nms", nms_indices(grasps, cfg.nms_translation, cfg.nms_rotation_deg))
 
     final = gripper_counts(grasps, scene.points, scene_target, gripper)

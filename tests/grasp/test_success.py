@@ -7,7 +7,7 @@ import pytest
 
 from affgrasp_jax.data.synthetic.scene import render_scene
 from affgrasp_jax.grasp import GraspConfig, GraspGroup
-from affgrasp_jax.grasp.compare import FAILURES, compare_orders, format_comparison, synthetic_scenes
+from affgrasp_jax.grasp.compare import compare_orders, format_comparison, outcomes, synthetic_scenes
 from affgrasp_jax.grasp.success import TABLE, SuccessCriteria, grasp_success, ground_truth_cloud
 
 UP = np.array([0.0, 0.0, 1.0])
@@ -100,11 +100,12 @@ def test_ground_truth_solid_matches_the_analytic_volume_and_the_table_lies_below
     assert not cloud.of_part(0, "no such part").any()
 
 
-def test_compare_orders_counts_add_up_and_repeat_per_seed():
+@pytest.mark.parametrize("judge", ["geometric", "physics"])
+def test_compare_orders_counts_add_up_and_repeat_per_seed(judge):
     scenes = synthetic_scenes(2, 112, 112, seed=5)
     masks = [None, np.zeros_like(scenes[1].target_mask)]  # scene 1: a segmenter that found nothing
-    report = compare_orders(scenes, masks=masks, cfg=FAST)
-    assert report["scenes"] == 2 and report["image_size"] == [112, 112]
+    report = compare_orders(scenes, masks=masks, cfg=FAST, judge=judge)
+    assert report["scenes"] == 2 and report["image_size"] == [112, 112] and report["judge"] == judge
     for mode in ("paper", "affordancenet"):
         figures = report["orders"][mode]
         assert 0.0 <= figures["success_rate"] <= 1.0 and 0.0 <= figures["any_success_rate"] <= 1.0
@@ -113,10 +114,10 @@ def test_compare_orders_counts_add_up_and_repeat_per_seed():
         assert figures["success_rate"] == pytest.approx(figures["successes"] / 2)
         assert 1 in figures["no_grasp_scenes"] and len(figures["no_grasp_scenes"]) == figures["failures"]["no_grasp"]
         assert [row[mode] for row in report["per_scene"]].count("success") == figures["successes"]
-    assert set(FAILURES) == set(report["orders"]["paper"]["failures"])
-    again = compare_orders(scenes, masks=masks, cfg=FAST)
+    assert set(outcomes(judge)[1:]) == set(report["orders"]["paper"]["failures"])
+    again = compare_orders(scenes, masks=masks, cfg=FAST, judge=judge)
     assert without_timings(again) == without_timings(report)
-    assert "paper" in format_comparison(report)
+    assert "paper" in format_comparison(report) and f"judged by {judge}" in format_comparison(report)
     # A scene depends only on (seed, index).
     np.testing.assert_array_equal(synthetic_scenes(3, 112, 112, seed=5)[1].depth, scenes[1].depth)
 
@@ -125,3 +126,15 @@ def without_timings(report):
     if isinstance(report, dict):
         return {k: without_timings(v) for k, v in report.items() if not k.startswith("seconds")}
     return report
+
+
+def test_wilson_interval_matches_scipys():
+    from scipy.stats import binomtest
+
+    from affgrasp_jax.grasp.compare import wilson_interval
+
+    for successes, trials in ((39, 64), (0, 10), (10, 10), (117, 200)):
+        want = binomtest(successes, trials).proportion_ci(method="wilson")
+        got = wilson_interval(successes, trials)
+        assert got == pytest.approx((want.low, want.high), abs=1e-4)
+    assert wilson_interval(0, 0) == (0.0, 1.0)
