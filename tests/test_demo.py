@@ -64,7 +64,8 @@ def tiny_demo(tmp_path_factory) -> tuple[DemoConfig, Path, dict]:
         segment=dataclasses.replace(SHIPPED_SEGMENT, max_new_tokens=8, batch_size=4),
         grpo_check_steps=1,
         eval_limit=2,
-        grasp_scenes=2,
+        grasp_scenes=1,
+        grasp_subsets=("synth_val_seen", "synth_hard"),
     )
     lines: list[str] = []
     report = run_demo(cfg, root / "out", log=lines.append)
@@ -109,11 +110,15 @@ def test_grasps_compare_both_orders_on_the_predicted_and_the_true_masks(tiny_dem
     for orders in (grasp["orders"], grasp["true_masks"]):
         for row in orders.values():
             assert sum(row["outcomes"].values()) == 2 and row["successes"] == row["outcomes"]["success"]
+    # one scene of each grasped subset, its figures apart too
+    assert [row["subset"] for row in grasp["per_scene"]] == ["synth_val_seen", "synth_hard"]
+    for name, part in grasp["subsets"].items():
+        assert part["scenes"] == 1 and sum(part["true_masks"]["paper"]["outcomes"].values()) == 1, name
     # the models' masks are empty (nothing parsed): no order finds a grasp on them
     assert all(row["outcomes"]["no_grasp"] == 2 for row in grasp["orders"].values())
-    assert len(grasp["views"]) == 2 and all(Path(p).stat().st_size > 0 for p in grasp["views"])
-    # the paper order's grasps on the true masks, executed: one strip of the phases per scene drawn
-    assert len(grasp["executions"]) == 2 and all(Path(p).stat().st_size > 0 for p in grasp["executions"])
+    assert len(grasp["views"]) == 1 and all(Path(p).stat().st_size > 0 for p in grasp["views"])
+    # the paper order's grasp on the true mask, executed: one strip of the phases per scene drawn
+    assert len(grasp["executions"]) == 1 and all(Path(p).stat().st_size > 0 for p in grasp["executions"])
 
 
 def test_the_summary_is_the_table_the_report_holds(tiny_demo):

@@ -20,6 +20,15 @@ Stage = Literal["sft", "grpo", "sam"]
 STAGES: tuple[Stage, ...] = ("sft", "grpo", "sam")
 
 
+# the evaluated subsets whose scenes can be grasped, and the synthetic split each one's scenes come from
+GRASP_SPLITS = {
+    "synth_val_seen": "val_seen",
+    "synth_val_novel": "val_novel",
+    "synth_easy": "reasoning_easy",
+    "synth_hard": "reasoning_hard",
+}
+
+
 @dataclasses.dataclass(frozen=True)
 class DemoConfig:
     """``affgrasp demo``: synthetic data -> models -> the ablation in miniature -> grasps.
@@ -34,8 +43,9 @@ class DemoConfig:
     image, ``docs/results/demo.md``), ``grpo`` from the SFT model, ``sam`` (on the part masks) from the
     SAM 2 base; a stage not retrained still runs ``grpo_check_steps`` GRPO steps from the SFT
     model, to show the trainer at work (0: none). The models answer as ``segment`` says.
-    ``eval_limit`` > 0 scores only the first samples of each subset. ``grasp_scenes`` scenes of
-    ``synth_val_seen`` are grasped in both candidate orders with ``grasp``'s geometry and judged by
+    ``eval_limit`` > 0 scores only the first samples of each subset. The first ``grasp_scenes``
+    scenes of each of ``grasp_subsets`` (evaluated ones: their masks are the last row's) are
+    grasped in both candidate orders with ``grasp``'s geometry and judged by
     ``grasp_judge`` (``physics``: executed in MuJoCo; ``geometric``: the jaws' volumes).
     """
 
@@ -56,10 +66,19 @@ class DemoConfig:
     eval_limit: int = C.number(0, ge=0)
     subsets: tuple[str, ...] = ("synth_val_seen", "synth_val_novel", "synth_easy", "synth_hard")
     grasp_scenes: int = C.number(16, ge=0)
+    grasp_subsets: tuple[str, ...] = ("synth_val_seen",)
     grasp: GraspConfig = dataclasses.field(default_factory=GraspConfig)
     grasp_judge: Judge = "physics"
     seed: int = 0
     mesh: MeshConfig = dataclasses.field(default_factory=MeshConfig)
+
+    def __post_init__(self) -> None:
+        unknown = [s for s in self.grasp_subsets if s not in GRASP_SPLITS or s not in self.subsets]
+        if not self.grasp_subsets or unknown:
+            raise C.ConfigError(
+                f"grasp_subsets {list(self.grasp_subsets)}: name evaluated subsets (subsets) among "
+                f"{', '.join(GRASP_SPLITS)}"
+            )
 
 
 C.register_preset(DemoConfig, "quick")(DemoConfig)

@@ -21,15 +21,15 @@ import numpy as np
 from affgrasp_jax.data.ragnet import open_subset
 from affgrasp_jax.data.sample import AffordanceSample, read_mask
 from affgrasp_jax.data.synthetic import scene_of
+from affgrasp_jax.demo.config import GRASP_SPLITS
 from affgrasp_jax.eval.evaluate import MASKS_DIR, SAMPLES_DIR, read_records
-from affgrasp_jax.grasp.compare import compare_orders
+from affgrasp_jax.grasp.compare import MODES, compare_orders
 from affgrasp_jax.grasp.filtering import Gripper
 from affgrasp_jax.grasp.physics import PhysicsJudge
 from affgrasp_jax.grasp.physics_view import execution_strip
 from affgrasp_jax.grasp.pipeline import grasp_scene
 from affgrasp_jax.grasp.view import render_grasp_view, write_png
 
-SUBSET, SPLIT = "synth_val_seen", "val_seen"
 VIEWS = 4  # scenes drawn into PNG views
 BOX_COLOUR, POINT_COLOUR = (0, 160, 255), (255, 255, 0)
 
@@ -39,21 +39,31 @@ def sample_index(sample: AffordanceSample) -> int:
     return int(Path(sample.mask_path).stem.rsplit("_", 1)[1])
 
 
-def predicted_mask(eval_dir: Path, sample: AffordanceSample, shape: tuple[int, int]) -> np.ndarray:
-    """The mask an ablation row wrote for ``sample`` (all False where it wrote none: an unparsed answer)."""
-    path = eval_dir / MASKS_DIR / SUBSET / f"{sample.sample_id}.png"
+def predicted_mask(eval_dir: Path, subset: str, sample: AffordanceSample, shape: tuple[int, int]) -> np.ndarray:
+    """The mask an ablation row wrote for ``sample`` of ``subset`` (all False where it wrote none: an
+    unparsed answer)."""
+    path = eval_dir / MASKS_DIR / subset / f"{sample.sample_id}.png"
     return read_mask(path) if path.is_file() else np.zeros(shape, bool)
 
 
 def grasp_rows(cfg: Any, data: Path, eval_dir: Path, views: Path) -> dict[str, Any]:
-    """``compare_orders`` on the predicted and on the true masks of ``cfg.grasp_scenes`` scenes; PNG views."""
-    samples = open_subset(data, SUBSET).samples[: cfg.grasp_scenes]
-    scenes = [scene_of(cfg.synth, SPLIT, sample_index(s)) for s in samples]
-    masks = [predicted_mask(eval_dir, s, scene.target_mask.shape) for s, scene in zip(samples, scenes)]
-    predicted = compare_orders(scenes, masks=masks, cfg=cfg.grasp, judge=cfg.grasp_judge)
-    truth = compare_orders(scenes, cfg=cfg.grasp, judge=cfg.grasp_judge)
-    records = {r["id"]: r for r in read_records(eval_dir / SAMPLES_DIR / f"{SUBSET}.jsonl")}
-    shown = list(zip(samples, scenes, masks))[:VIEWS]
+    """``compare_orders`` on the predicted and on the true masks of the first ``cfg.grasp_scenes``
+    scenes of each of ``cfg.grasp_subsets`` (pooled, and per subset under ``subsets``); PNG views of
+    the first subset's first scenes."""
+    samples, scenes, masks, groups = [], [], [], []
+    for subset in cfg.grasp_subsets:
+        chosen = open_subset(data, subset).samples[: cfg.grasp_scenes]
+        for sample in chosen:
+            scene = scene_of(cfg.synth, GRASP_SPLITS[subset], sample_index(sample))
+            samples.append(sample)
+            scenes.append(scene)
+            masks.append(predicted_mask(eval_dir, subset, sample, scene.target_mask.shape))
+            groups.append(subset)
+    predicted = compare_orders(scenes, masks=masks, cfg=cfg.grasp, judge=cfg.grasp_judge, groups=groups)
+    truth = compare_orders(scenes, cfg=cfg.grasp, judge=cfg.grasp_judge, groups=groups)
+    first = cfg.grasp_subsets[0]
+    records = {r["id"]: r for r in read_records(eval_dir / SAMPLES_DIR / f"{first}.jsonl")}
+    shown = [(s, scene, mask) for s, scene, mask, g in zip(samples, scenes, masks, groups) if g == first][:VIEWS]
     drawn = [
         write_view(views / f"{s.sample_id}.png", scene, mask, records.get(s.sample_id), cfg.grasp)
         for s, scene, mask in shown
@@ -68,7 +78,15 @@ def grasp_rows(cfg: Any, data: Path, eval_dir: Path, views: Path) -> dict[str, A
         "scenes": len(scenes),
         "orders": predicted["orders"],
         "true_masks": truth["orders"],
-        "per_scene": predicted["per_scene"],
+        "subsets": {
+            name: {
+                "scenes": group["scenes"],
+                "orders": {mode: group[mode] for mode in MODES},
+                "true_masks": {mode: truth["groups"][name][mode] for mode in MODES},
+            }
+            for name, group in predicted["groups"].items()
+        },
+        "per_scene": [dict(row, subset=g) for row, g in zip(predicted["per_scene"], groups)],
         "views": [str(p) for p in drawn],
         "executions": [str(p) for p in executed],
     }

@@ -7,9 +7,9 @@ Five stages, each a call into the same library the commands use:
    ``train_grpo``, ``train_sam``), plus a few GRPO steps from the SFT model when GRPO is not retrained;
 3. the ablation: ``run_eval`` of every row (two floors, then the model after each training stage)
    on the synthetic evaluation subsets, one compiled model per architecture for all rows;
-4. grasps: the last row's masks on scenes of ``synth_val_seen``, grasped in the paper's order
+4. grasps: the last row's masks on scenes of ``grasp_subsets``, grasped in the paper's order
    (full-scene candidates, then the mask's 3D IoU) and in AffordanceNet's (the cloud cropped by the
-   mask first), judged against the scenes' ground-truth geometry (``grasp.success``);
+   mask first), judged against the scenes' true geometry (``grasp_judge``: executed in MuJoCo);
 5. the summary: ``summary.md``, ``report.json`` and PNG views of masks, boxes, points and grasps.
 """
 

@@ -79,7 +79,8 @@ def stage_notes(ablation: dict[str, dict[str, dict[str, Any]]]) -> list[str]:
 
 def grasp_table(grasp: dict[str, Any]) -> list[str]:
     """Markdown lines: per candidate order, on the predicted and on the true masks, the success rate
-    of the chosen grasp and how many scenes failed for each reason."""
+    of the chosen grasp (with its 95 % Wilson interval) and how many scenes failed for each reason;
+    over all grasped scenes, then per subset when there are several."""
     if not grasp:
         return ["No grasps were run (grasp_scenes=0)."]
     reasons = list(next(iter(grasp["orders"].values()))["failures"])
@@ -87,16 +88,19 @@ def grasp_table(grasp: dict[str, Any]) -> list[str]:
     lines = [
         f"Each order's chosen grasp, judged by {grasp['judge']}: {judged[grasp['judge']]}.",
         "",
-        "| masks | order | success | " + " | ".join(reasons) + " |",
-        "|" + " --- |" * (len(reasons) + 3),
+        "| scenes | masks | order | success | 95% interval | " + " | ".join(reasons) + " |",
+        "|" + " --- |" * (len(reasons) + 5),
     ]
-    for masks, orders in (("predicted", grasp["orders"]), ("true", grasp["true_masks"])):
-        for order, row in orders.items():
-            lines.append(
-                f"| {masks} | {order} | {row['success_rate']:.0%} ({row['successes']}/{grasp['scenes']}) | "
-                + " | ".join(str(row["failures"][reason]) for reason in reasons)
-                + " |"
-            )
+    subsets = grasp.get("subsets", {})
+    parts = [("all", grasp)] + (list(subsets.items()) if len(subsets) > 1 else [])
+    for name, part in parts:
+        for masks, orders in (("predicted", part["orders"]), ("true", part["true_masks"])):
+            for order, row in orders.items():
+                low, high = row["success_interval"]
+                lines.append(
+                    f"| {name} | {masks} | {order} | {row['success_rate']:.0%} ({row['successes']}/{part['scenes']}) | "
+                    f"{low:.0%}-{high:.0%} | " + " | ".join(str(row["failures"][reason]) for reason in reasons) + " |"
+                )
     return lines
 
 

@@ -94,6 +94,7 @@ def compare_orders(
     criteria: SuccessCriteria = SuccessCriteria(),
     judge: Judge = "physics",
     physics: PhysicsCriteria = PhysicsCriteria(),
+    groups: Sequence[str] | None = None,
 ) -> dict:
     """Success of each order's best grasp over ``scenes`` (a count to render, or the scenes), by ``judge``.
 
@@ -104,15 +105,18 @@ def compare_orders(
     included) and of each failure (``failures``), the scenes with no grasp, the rate at which
     any returned grasp succeeds (affordancenet's order returns more grasps: not a like-for-like
     figure) and seconds; then one row per scene. Keys starting with ``seconds`` are timings,
-    the rest is deterministic. ``judge`` names the judge in the report.
+    the rest is deterministic. ``judge`` names the judge in the report. ``groups[i]`` labels scene
+    ``i`` (its subset, say); the report then holds the same figures per group under ``groups``.
     """
     if isinstance(scenes, int):
         scenes = synthetic_scenes(scenes, width, height, seed, classes)
     scenes = list(scenes)
     if masks is not None and len(masks) != len(scenes):
         raise ValueError(f"got {len(masks)} masks for {len(scenes)} scenes")
+    if groups is not None and len(groups) != len(scenes):
+        raise ValueError(f"got {len(groups)} group labels for {len(scenes)} scenes")
     names = outcomes(judge)
-    orders = {mode: {"reasons": [], "any_success": 0, "seconds": 0.0, "judge_seconds": 0.0} for mode in MODES}
+    orders = {mode: {"reasons": [], "any_success": [], "seconds": 0.0, "judge_seconds": 0.0} for mode in MODES}
     rows = []
     start = time.perf_counter()
     for index, scene in enumerate(scenes):
@@ -136,7 +140,7 @@ def compare_orders(
                 orders[mode]["judge_seconds"] += time.perf_counter() - tick
                 reason, any_success = str(reasons[0]), bool((reasons == "success").any())
             orders[mode]["reasons"].append(reason)
-            orders[mode]["any_success"] += any_success
+            orders[mode]["any_success"].append(any_success)
             row[mode] = reason
         rows.append(row)
     elapsed = time.perf_counter() - start
@@ -150,19 +154,43 @@ def compare_orders(
         "seconds_per_scene": elapsed / n,
     }
     for mode, state in orders.items():
-        reasons = np.array(state["reasons"], dtype=str)
         report["orders"][mode] = {
-            "success_rate": float(np.mean(reasons == "success")) if len(reasons) else 0.0,
-            "successes": int(np.sum(reasons == "success")),
-            "success_interval": list(wilson_interval(int(np.sum(reasons == "success")), len(reasons))),
-            "outcomes": {reason: int(np.sum(reasons == reason)) for reason in names},
-            "failures": {reason: int(np.sum(reasons == reason)) for reason in names[1:]},
-            "no_grasp_scenes": np.flatnonzero(reasons == "no_grasp").tolist(),
-            "any_success_rate": state["any_success"] / n,
+            **_figures(np.array(state["reasons"], dtype=str), np.array(state["any_success"], bool), names),
             "seconds_per_scene": state["seconds"] / n,
             "seconds_judging_per_scene": state["judge_seconds"] / n,
         }
+    if groups is not None:
+        labels = np.asarray(groups, dtype=str)
+        report["groups"] = {
+            str(group): {
+                "scenes": int(np.sum(labels == group)),
+                **{
+                    mode: _figures(
+                        np.array(state["reasons"], dtype=str)[labels == group],
+                        np.array(state["any_success"], bool)[labels == group],
+                        names,
+                    )
+                    for mode, state in orders.items()
+                },
+            }
+            for group in dict.fromkeys(groups)
+        }
     return report
+
+
+def _figures(reasons: np.ndarray, any_success: np.ndarray, names: Sequence[str]) -> dict:
+    """One order's figures over some scenes: its chosen grasps' ``reasons`` and whether any of its
+    grasps succeeded, per scene."""
+    successes = int(np.sum(reasons == "success"))
+    return {
+        "success_rate": successes / len(reasons) if len(reasons) else 0.0,
+        "successes": successes,
+        "success_interval": list(wilson_interval(successes, len(reasons))),
+        "outcomes": {reason: int(np.sum(reasons == reason)) for reason in names},
+        "failures": {reason: int(np.sum(reasons == reason)) for reason in names[1:]},
+        "no_grasp_scenes": np.flatnonzero(reasons == "no_grasp").tolist(),
+        "any_success_rate": float(np.mean(any_success)) if len(any_success) else 0.0,
+    }
 
 
 def format_comparison(report: dict) -> str:
