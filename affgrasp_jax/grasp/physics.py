@@ -33,7 +33,7 @@ itself does not import it.
 from __future__ import annotations
 
 import dataclasses
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 
@@ -43,6 +43,7 @@ from affgrasp_jax.data.synthetic.shapes import Box, Capsule, Cylinder, Ellipsoid
 from affgrasp_jax.errors import MissingDependency
 from affgrasp_jax.grasp.candidates import GraspGroup
 from affgrasp_jax.grasp.filtering import Gripper
+from affgrasp_jax.grasp.success import JudgedGrasps
 
 PHYSICS_REASONS = ("success", "collides", "empty", "wrong_part", "dropped")
 MAX_OPENING = 0.06  # each finger's inner face at most this far from the hand's centre plane
@@ -82,22 +83,12 @@ class Snapshot:
 
 
 @dataclasses.dataclass(frozen=True)
-class PhysicsOutcome:
+class PhysicsOutcome(JudgedGrasps):
     """Per grasp: the reason (one of ``PHYSICS_REASONS``) and the target's rise (metres)."""
 
+    NAMES: ClassVar[tuple[str, ...]] = PHYSICS_REASONS
     reasons: np.ndarray
     rise: np.ndarray
-
-    @property
-    def success(self) -> np.ndarray:
-        return self.reasons == "success"
-
-    def __len__(self) -> int:
-        return len(self.reasons)
-
-    def counts(self) -> dict[str, int]:
-        """How many grasps have each reason."""
-        return {reason: int(np.sum(self.reasons == reason)) for reason in PHYSICS_REASONS}
 
 
 def _mujoco() -> Any:

@@ -26,6 +26,7 @@ synthetic scenes; ``affgrasp_jax.grasp`` itself does not import them.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import ClassVar
 
 import numpy as np
 
@@ -119,14 +120,11 @@ def _grid_cells(low: np.ndarray, high: np.ndarray, s: float) -> np.ndarray:
     return np.stack(np.meshgrid(*axes, indexing="ij"), axis=-1).reshape(-1, 3)
 
 
-@dataclass(frozen=True)
-class GraspOutcome:
-    """Per grasp: the reason (one of ``REASONS``) and the ground-truth point counts behind it."""
+class JudgedGrasps:
+    """What a judge says of each grasp: ``reasons`` (str), one of the judge's ``NAMES``, success first."""
 
-    reasons: np.ndarray  # str
-    hand_points: np.ndarray  # solid points in fingers, palm and corridor
-    closing_points: np.ndarray  # solid points between the jaws
-    target_points: np.ndarray  # of those, the target part's
+    NAMES: ClassVar[tuple[str, ...]]
+    reasons: np.ndarray
 
     @property
     def success(self) -> np.ndarray:
@@ -137,7 +135,18 @@ class GraspOutcome:
 
     def counts(self) -> dict[str, int]:
         """How many grasps have each reason."""
-        return {reason: int(np.sum(self.reasons == reason)) for reason in REASONS}
+        return {reason: int(np.sum(self.reasons == reason)) for reason in self.NAMES}
+
+
+@dataclass(frozen=True)
+class GraspOutcome(JudgedGrasps):
+    """Per grasp: the reason (one of ``REASONS``) and the ground-truth point counts behind it."""
+
+    NAMES: ClassVar[tuple[str, ...]] = REASONS
+    reasons: np.ndarray  # str
+    hand_points: np.ndarray  # solid points in fingers, palm and corridor
+    closing_points: np.ndarray  # solid points between the jaws
+    target_points: np.ndarray  # of those, the target part's
 
 
 def grasp_success(
