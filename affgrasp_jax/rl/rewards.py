@@ -50,7 +50,9 @@ class RewardConfig:
     divided by the item count (0..2).
     Accuracy: matched one-to-one (optimal assignment) between predicted and true items; each
     criterion a matched pair meets adds ``1 / max(N, K)``: box IoU > ``iou_threshold``, box L1
-    < ``box_l1_threshold`` and point distance < ``point_threshold``.
+    < ``box_l1_threshold`` and point distance < ``point_threshold``. Those two are pixels of an image
+    whose longer side is ``threshold_size`` (0: of any image): with it set they scale with each
+    image's longer side, so the paper's 10 px and 30 px at 840 px are 1.33 px and 4 px at 112 px.
     ``extra``: the user's own reward functions (``module:function`` or ``file.py:function``, TRL's
     convention: ``rl.extra_rewards``), weighted by ``extra_weights`` (empty: 1 each) into the total.
     """
@@ -69,6 +71,7 @@ class RewardConfig:
     point_threshold: float = 30.0
     point_distance: Literal["l1", "euclidean"] = "l1"
     point_in_box: bool = False  # the point criterion also needs the point inside its own box
+    threshold_size: float = 0.0  # the image side the pixel thresholds are for (0: any size)
     strict_items: bool = False  # one malformed item zeroes the accuracy of the response
     w_thinking_format: float = 1.0
     w_answer_format: float = 1.0
@@ -90,6 +93,10 @@ class RewardConfig:
             raise ConfigError(f"max_items and max_sentences must be >= 1, got {self.max_items}, {self.max_sentences}")
         if self.allowed_repeats < 0:
             raise ConfigError(f"allowed_repeats must be >= 0, got {self.allowed_repeats}")
+        if self.threshold_size < 0:
+            raise ConfigError(
+                f"threshold_size must be >= 0 (0: thresholds at any image size), got {self.threshold_size}"
+            )
 
     @classmethod
     def preset(cls, name: str) -> "RewardConfig":
@@ -150,8 +157,20 @@ def non_repeat_reward(parsed: ParsedResponses, cfg: RewardConfig) -> jax.Array:
     return (repeats <= cfg.allowed_repeats).astype(jnp.float32)
 
 
-def criteria_matrix(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig) -> jax.Array:
-    """[B, K, K] criteria met by each (predicted item, true item) pair: 0..3, 0 off the valid block."""
+def threshold_scale(image_sizes: jax.Array | None, cfg: RewardConfig) -> jax.Array:
+    """[B, 1, 1] (or a scalar) factor of the pixel thresholds: each image's longer side over
+    ``cfg.threshold_size``, 1 where that is 0 or no sizes are given."""
+    if not cfg.threshold_size or image_sizes is None:
+        return jnp.float32(1.0)
+    return (jnp.max(jnp.asarray(image_sizes, jnp.float32), axis=-1) / cfg.threshold_size)[:, None, None]
+
+
+def criteria_matrix(
+    parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig, image_sizes: jax.Array | None = None
+) -> jax.Array:
+    """[B, K, K] criteria met by each (predicted item, true item) pair: 0..3, 0 off the valid block.
+
+    ``image_sizes`` [B, 2] scale the pixel thresholds when ``cfg.threshold_size`` is set."""
     pred, true = parsed.boxes[:, :, None, :], targets.boxes[:, None, :, :]
     one = 1.0 if cfg.iou_plus_one else 0.0
     lo, hi = jnp.maximum(pred[..., :2], true[..., :2]), jnp.minimum(pred[..., 2:], true[..., 2:])
@@ -162,13 +181,14 @@ def criteria_matrix(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardC
     # inter / union > t without the division. Overlap implies both boxes have positive sides, so
     # the union is positive wherever the ratio can pass; NaN fails every comparison.
     iou_ok = (union > 0) & (inter > cfg.iou_threshold * union)
+    factor = threshold_scale(image_sizes, cfg)
     l1 = jnp.abs(pred - true).sum(-1)
-    l1_ok = l1 < cfg.box_l1_threshold * (4.0 if cfg.box_l1 == "mean" else 1.0)
+    l1_ok = l1 < cfg.box_l1_threshold * factor * (4.0 if cfg.box_l1 == "mean" else 1.0)
     delta = parsed.points[:, :, None, :] - targets.points[:, None, :, :]
     if cfg.point_distance == "euclidean":
-        point_ok = (delta**2).sum(-1) < cfg.point_threshold**2
+        point_ok = (delta**2).sum(-1) < (cfg.point_threshold * factor) ** 2
     else:
-        point_ok = jnp.abs(delta).sum(-1) < cfg.point_threshold
+        point_ok = jnp.abs(delta).sum(-1) < cfg.point_threshold * factor
     if cfg.point_in_box:
         p, b = parsed.points, parsed.boxes
         inside = ((p >= b[..., :2]) & (p <= b[..., 2:])).all(-1)  # each point in its own box
@@ -177,9 +197,9 @@ def criteria_matrix(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardC
     return jnp.where(parsed.coords_ok[:, :, None] & targets.valid[:, None, :], met, 0.0)
 
 
-def _matching(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig):
+def _matching(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig, image_sizes: jax.Array | None):
     """Optimal matching: (assigned true item per predicted item [B, K], met [B, K, K], scale [B])."""
-    met = criteria_matrix(parsed, targets, cfg)
+    met = criteria_matrix(parsed, targets, cfg, image_sizes)
     num_pred = parsed.item_count
     num_true = targets.valid.sum(-1).astype(jnp.int32)
     # Minimising 3 - met over min(M, N) pairs is maximising the criteria met (they are >= 0).
@@ -192,9 +212,12 @@ def _matching(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig)
     return col_of_row, met, scale
 
 
-def accuracy_reward(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig) -> jax.Array:
-    """[B] criteria met by the optimally matched pairs, divided by max(N, K): 0..3."""
-    col_of_row, met, scale = _matching(parsed, targets, cfg)
+def accuracy_reward(
+    parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig, image_sizes: jax.Array | None = None
+) -> jax.Array:
+    """[B] criteria met by the optimally matched pairs, divided by max(N, K): 0..3 (``image_sizes``:
+    ``criteria_matrix``'s)."""
+    col_of_row, met, scale = _matching(parsed, targets, cfg, image_sizes)
     return _matched_sum(met, col_of_row) * scale
 
 
@@ -211,7 +234,7 @@ def reward_components(
     ``affordance`` (0..2) adds ``1 / max(N, K)`` for each matched pair whose ``aff_methods``, and
     again whose ``aff_parts``, equal the true item's (our extension; weight 0 in both presets).
     """
-    col_of_row, met, scale = _matching(parsed, targets, cfg)
+    col_of_row, met, scale = _matching(parsed, targets, cfg, image_sizes)
     same = []
     pairs = ((parsed.method_ids, targets.method_ids), (parsed.part_ids, targets.part_ids))
     for pred_ids, true_ids in pairs:

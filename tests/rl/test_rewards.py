@@ -383,3 +383,20 @@ def test_bad_inputs_are_named():
 def test_malformed_image_sizes_raise_naming_the_item(sizes):
     with pytest.raises(ValueError, match=r"image_sizes\[1\]: expected \(width, height\)"):
         score(["a", "b"], [[], []], sizes)
+
+
+def test_pixel_thresholds_scale_with_the_image_when_their_size_is_given():
+    """threshold_size=840: the paper's 10 px box L1 and 30 px point distance are 1.33 px and 4 px at 112 px."""
+    response = (
+        '<think>x</think><answer>[{"bbox": [12, 10, 50, 40], "point": [22, 21], '
+        '"aff_methods": "grasp", "aff_parts": "handle"}]</answer>'
+    )
+    target = [[{"bbox": [10, 10, 50, 40], "point": [20, 20], "aff_methods": "grasp", "aff_parts": "handle"}]]
+    scaled = RewardConfig(threshold_size=840.0)
+    for size, plain_accuracy, scaled_accuracy in (((112, 112), 3.0, 2.0), ((840, 630), 3.0, 3.0), ((28, 20), 3.0, 1.0)):
+        # box L1 2 px, point L1 3 px: at 112 px the box misses 1.33 px and the point passes 4 px;
+        # at 28 px (1 px box, 1 px point) both miss; at 840 px nothing changes
+        assert rewards.score([response], target, [size])["accuracy"][0] == pytest.approx(plain_accuracy)
+        assert rewards.score([response], target, [size], scaled)["accuracy"][0] == pytest.approx(scaled_accuracy)
+    with pytest.raises(ConfigError, match="threshold_size"):
+        RewardConfig(threshold_size=-1.0)
