@@ -216,6 +216,8 @@ class PhysicsJudge:
         self._bodies = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, f"obj{i}") for i in range(len(scene.objects))]
         self._hand = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand")
         self._mocap = m.body_mocapid[mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_BODY, "hand_target")]
+        joints = [mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name) for name in ("left", "right")]
+        self._finger_joints = [(m.jnt_qposadr[j], m.jnt_dofadr[j]) for j in joints]
         self._settled = self._settle()
 
     def _settle(self) -> Any:
@@ -242,9 +244,8 @@ class PhysicsJudge:
         d.qpos[qpos : qpos + 3], d.qpos[qpos + 3 : qpos + 7] = position, _quat(rotation)
         d.qvel[dof : dof + 6] = 0.0
         d.mocap_pos[self._mocap], d.mocap_quat[self._mocap] = position, _quat(rotation)
-        for name in ("left", "right"):
-            jid = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_JOINT, name)
-            d.qpos[m.jnt_qposadr[jid]], d.qvel[m.jnt_dofadr[jid]] = opening, 0.0
+        for qpos_adr, dof_adr in self._finger_joints:
+            d.qpos[qpos_adr], d.qvel[dof_adr] = opening, 0.0
         d.ctrl[:] = opening
         mujoco.mj_forward(m, d)
 

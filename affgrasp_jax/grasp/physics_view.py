@@ -39,10 +39,9 @@ def snapshot_image(judge: PhysicsJudge, snapshot: Snapshot, scale: int = 3) -> n
     import mujoco
 
     m, scene = judge.model, judge.scene
-    colours = {}
-    for index, obj in enumerate(scene.objects):
-        for k, (_, _, material) in enumerate(obj.primitives):
-            colours[f"obj{index}"] = colours.get(f"obj{index}", []) + [obj.albedo(material)]
+    colours = {
+        f"obj{i}": [obj.albedo(material) for _, _, material in obj.primitives] for i, obj in enumerate(scene.objects)
+    }
     surfaces = []
     for g in range(m.ngeom):
         name = mujoco.mj_id2name(m, mujoco.mjtObj.mjOBJ_GEOM, g) or ""

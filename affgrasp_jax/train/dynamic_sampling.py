@@ -54,6 +54,10 @@ class ScoredGroups:
         return np.asarray(groups_with_spread(self.rewards["total"], self.group_size)) & self.prompts.valid
 
 
+# the Rollout fields with one row per completion
+_ROW_FIELDS = ("prompt_ids", "prompt_mask", "completion_ids", "completion_mask", "logprobs", "lengths")
+
+
 def _left_join(arrays: Sequence[np.ndarray], fill: int) -> np.ndarray:
     """Row blocks ``(rows_i, width_i)`` stacked after left-padding each to the widest with ``fill``."""
     width = max(a.shape[1] for a in arrays)
@@ -84,9 +88,6 @@ def take_groups(scored: ScoredGroups, groups: np.ndarray, valid: bool = True) ->
         text=None if r.text is None else [r.text[i] for i in rows],
     )
     return ScoredGroups(prompts, rollout, {name: values[rows] for name, values in scored.rewards.items()})
-
-
-_ROW_FIELDS = ("prompt_ids", "prompt_mask", "completion_ids", "completion_mask", "logprobs", "lengths")
 
 
 def join_groups(parts: Sequence[ScoredGroups], pad_token_id: int) -> ScoredGroups:
