@@ -234,11 +234,12 @@ def our_iteration(ours: OurTrainer, work: Workload, tokenizer: Any, key: jax.Arr
 
 
 def time_ours(folder: Path, dtype: str, work: Workload, tokenizer: Any) -> list[dict[str, float]]:
+    """The iterations' splits, the first (compiling) one first."""
     bucket = -(-work.input_ids.shape[1] // 32) * 32  # the prompts' one bucket: their length rounded up to 32
     ours = our_trainer(folder, dtype, WARMUP + REPEATS, bucket, tokenizer.pad_token_id)
     runs = [our_iteration(ours, work, tokenizer, jax.random.key(i)) for i in range(WARMUP + REPEATS)]
     print(f"ours {dtype}: first iteration (with compilation) {runs[0]['total']:.1f} s", file=sys.stderr)
-    return runs[WARMUP:]
+    return runs
 
 
 class IterationTimer(transformers.TrainerCallback):
@@ -338,7 +339,9 @@ def median_split(runs: list[dict[str, float]]) -> dict[str, float]:
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dtypes", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
-    dtypes = parser.parse_args().dtypes.split(",")
+    parser.add_argument("--ours-only", action="store_true", help="time ours alone (no ratio): compile seconds")
+    args = parser.parse_args()
+    dtypes = args.dtypes.split(",")
     cfg = bench_config()
     torch.manual_seed(0)
     reference = transformers.Qwen2_5_VLForConditionalGeneration(
@@ -366,7 +369,15 @@ def main() -> None:
         )
         for dtype in dtypes:
             name, torch_dtype = DTYPES[dtype]
-            ours = median_split(time_ours(folder, dtype, work, tokenizer))
+            runs = time_ours(folder, dtype, work, tokenizer)
+            ours = median_split(runs[WARMUP:])
+            # the first iteration's extra seconds: tracing and compiling each part's programs
+            figures[f"compile_s_{name}"] = {k: round(runs[0][k] - ours[k], 2) for k in ("rollout", "update")}
+            if args.ours_only:
+                figures[f"ours_s_{name}"] = round(ours["total"], 2)
+                figures[f"ours_split_{name}"] = {k: round(v, 3) for k, v in ours.items() if k != "total"}
+                print(f"{name}: ours {ours['total']:.1f} s, compile {figures[f'compile_s_{name}']}", file=sys.stderr)
+                continue
             ref = median_split(time_trl(folder, torch_dtype, work, processor, str(Path(tmp) / f"trl-{name}")))
             peak = measure_matmul_peak(dtype)
             print(

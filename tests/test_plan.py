@@ -529,3 +529,89 @@ def test_rollout_search_reuses_the_base_rollout_and_compiles_each_mesh(compiled_
     assert all(t["fits"] and t["iteration_s"] > 0 for t in found["trials"])
     assert found["best"]["iteration_s"] == min(t["iteration_s"] for t in found["trials"])
     assert rollout_search_line(found).startswith("search: fastest rollout that fits: ")
+
+
+def test_bytes_accessed_equal_xla_on_a_loop_free_program_and_count_every_layer_of_a_scan():
+    """Per instruction the count is XLA's cost analysis (CPU compiler, unrolled layers); scanned, XLA reads the
+    layer loop's body once while the count reads it once per layer, and comes to the unrolled program's."""
+    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration, forward
+    from affgrasp_jax.plan.hlo import bytes_accessed
+
+    ids = jax.ShapeDtypeStruct((2, 16), np.int32)
+    figures = {}
+    for scan in (False, True):
+        cfg = dataclasses.replace(C.preset(Qwen2_5_VLConfig, "tiny"), scan_layers=scan)
+        cfg = dataclasses.replace(cfg, text=dataclasses.replace(cfg.text, num_hidden_layers=4))
+        graphdef, state = nnx.split(
+            nnx.eval_shape(lambda cfg=cfg: Qwen2_5_VLForConditionalGeneration(cfg, rngs=nnx.Rngs(0)))
+        )
+
+        def logits(state, ids, graphdef=graphdef):
+            positions = jax.numpy.broadcast_to(jax.numpy.arange(16), (3, 2, 16))
+            return forward(graphdef, state, input_ids=ids, attention_mask=ids * 0 + 1, position_ids=positions).logits
+
+        compiled = jax.jit(logits).lower(state, ids).compile()
+        cost = compiled.cost_analysis()
+        cost = cost[0] if isinstance(cost, (list, tuple)) else cost
+        text = compiled.as_text()
+        figures[scan] = (cost["bytes accessed"], bytes_accessed(text), bytes_accessed(text, loops=False))
+    xla, counted, once = figures[False]
+    assert counted == once == pytest.approx(xla, rel=1e-3)
+    xla_scanned, counted_scanned, once_scanned = figures[True]
+    assert once_scanned == pytest.approx(xla_scanned, rel=1e-3)
+    assert xla_scanned < 0.7 * xla  # the compiler's own count misses three of the four layers
+    assert counted_scanned == pytest.approx(counted, rel=0.05)
+
+
+def test_bytes_accessed_read_slices_and_in_place_updates_as_their_parts():
+    """A fusion that slices one layer out of a stacked operand reads the layer; a buffer updated in place counts
+    the update; an asynchronous copy counts its operand read and its result written; a loop body its trips."""
+    from affgrasp_jax.plan.hlo import bytes_accessed
+
+    text = "\n".join(
+        [
+            "%fused_slice (p0: f32[8,64,64], p1: s32[]) -> f32[64,64] {",
+            "  %param_0 = f32[8,64,64]{2,1,0} parameter(0)",
+            "  %param_1 = s32[]{:T(128)} parameter(1)",
+            "  %zero = s32[] constant(0)",
+            "  %ds = f32[1,64,64]{2,1,0} dynamic-slice(%param_0, %param_1, %zero, %zero), sizes={1,64,64}",
+            "  ROOT %r = f32[64,64]{1,0} bitcast(%ds)",
+            "}",
+            "%fused_update (p0: f32[8,64,64], p1: f32[1,64,64], p2: s32[]) -> f32[8,64,64] {",
+            "  %param_0 = f32[8,64,64]{2,1,0} parameter(0)",
+            "  %param_1 = f32[1,64,64]{2,1,0} parameter(1)",
+            "  %param_2 = s32[] parameter(2)",
+            "  %zero = s32[] constant(0)",
+            "  ROOT %dus = f32[8,64,64]{2,1,0} dynamic-update-slice(%param_0, %param_1, %param_2, %zero, %zero)",
+            "}",
+            "%body (p: (s32[], f32[8,64,64])) -> (s32[], f32[8,64,64]) {",
+            "  %p = (s32[], f32[8,64,64]) parameter(0)",
+            "  %i = s32[] get-tuple-element(%p), index=0",
+            "  %w = f32[8,64,64]{2,1,0} get-tuple-element(%p), index=1",
+            "  %layer = f32[64,64]{1,0} fusion(%w, %i), kind=kLoop, calls=%fused_slice",
+            "  %one = s32[] constant(1)",
+            "  %next = s32[] add(%i, %one)",
+            "  ROOT %t = (s32[], f32[8,64,64]) tuple(%next, %w)",
+            "}",
+            "%cond (p: (s32[], f32[8,64,64])) -> pred[] {",
+            "  %p = (s32[], f32[8,64,64]) parameter(0)",
+            "  %i = s32[] get-tuple-element(%p), index=0",
+            "  %n = s32[] constant(8)",
+            "  ROOT %lt = pred[] compare(%i, %n), direction=LT",
+            "}",
+            "ENTRY %main (w: f32[8,64,64], u: f32[1,64,64]) -> f32[8,64,64] {",
+            "  %w = f32[8,64,64]{2,1,0} parameter(0)",
+            "  %u = f32[1,64,64]{2,1,0} parameter(1)",
+            "  %zero = s32[] constant(0)",
+            "  %init = (s32[], f32[8,64,64]) tuple(%zero, %w)",
+            "  %loop = (s32[], f32[8,64,64]) while(%init), condition=%cond, body=%body",
+            "  %cs = (f32[1,64,64], f32[1,64,64], u32[]) copy-start(%u)",
+            "  %cd = f32[1,64,64]{2,1,0} copy-done(%cs)",
+            "  ROOT %out = f32[8,64,64]{2,1,0} fusion(%w, %cd, %zero), kind=kLoop, calls=%fused_update",
+            "}",
+        ]
+    )
+    layer, step = 64 * 64 * 4, 4 + 12  # a trip also reads its index and adds one to its counter
+    # the loop: 8 trips of one layer sliced (read) and written; the copy: read and write; the update: read, write
+    assert bytes_accessed(text) == 8 * (2 * layer + step) + 2 * layer + 2 * layer + 4
+    assert bytes_accessed(text, loops=False) == (2 * layer + step) + 2 * layer + 2 * layer + 4

@@ -25,6 +25,7 @@ A model class inherits ``Pretrained`` and sets its ``checkpoint_format``; it the
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import math
@@ -37,13 +38,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx, traverse_util
+from jax.sharding import PartitionSpec as P
 from safetensors import SafetensorError, safe_open
 from safetensors.numpy import save_file
 
 from affgrasp_jax.config import ConfigError
 from affgrasp_jax.errors import DISK_ERRNOS, CheckpointError, DiskError
+from affgrasp_jax.models import stacked
 from affgrasp_jax.models.dtypes import dtype_overrides, normalize_dtype
-from affgrasp_jax.models.lora import LoraConfig, apply_lora, linear_layers, lora_layers, merged_state
+from affgrasp_jax.models.lora import LoraConfig, apply_lora, layer_names, linear_layers, lora_layers, merged_state
 from affgrasp_jax.parallel.logical import TRAINING, LogicalRules, logical_spec, path_name, variable_axes
 
 log = logging.getLogger(__name__)
@@ -248,10 +251,11 @@ def load_pretrained(
     expected = {path_name(path): var.get_value() for path, var in flat}
     axes = {path_name(path): variable_axes(var, path_name(path)) for path, var in flat} if mesh is not None else {}
     names = name_map(config)
-    wanted = {}  # checkpoint name -> (model path, layout)
-    for path in expected:
-        name, layout = names.tensor(path, tuple(expected[path].shape))
-        wanted[name] = (path, layout)
+    # checkpoint name -> (model path, layout, layer index in a stacked variable or None)
+    wanted: dict[str, tuple[str, Layout, int | None]] = {}
+    for path, var in flat:
+        for name, layout, layer in checkpoint_names(names, path, var):
+            wanted[name] = (path_name(path), layout, layer)
 
     files = tensor_files(folder)
     by_canonical = {names.canonical(name): name for name in files}
@@ -265,9 +269,9 @@ def load_pretrained(
         problems.append(f"unexpected tensor(s) {_listing(unexpected)}")
     stored = _headers(files, [by_canonical[c] for c in wanted if c in by_canonical])
     misfits = []
-    for canonical, (path, layout) in wanted.items():
+    for canonical, (path, layout, layer) in wanted.items():
         if canonical in by_canonical:
-            need = layout.checkpoint_shape(tuple(expected[path].shape))
+            need = layout.checkpoint_shape(tuple(expected[path].shape)[0 if layer is None else 1 :])
             have, kind = stored[by_canonical[canonical]]
             if have != need:
                 misfits.append(f"{by_canonical[canonical]} has shape {have}, the model needs {need}")
@@ -280,42 +284,80 @@ def load_pretrained(
     if skipped:
         log.info("skipped %d tensors of %s the model does not use (e.g. %s)", len(skipped), folder, skipped[0])
 
-    loaded: dict[tuple, jax.Array] = {}
+    loaded: dict[str, jax.Array] = {}
     by_file: dict[Path, list[str]] = {}
     for canonical in wanted:
         by_file.setdefault(files[by_canonical[canonical]], []).append(by_canonical[canonical])
     for file, file_names in by_file.items():
         for name, tensor in _read(file, file_names):
-            path, layout = wanted[names.canonical(name)]
+            path, layout, layer = wanted[names.canonical(name)]
             target = expected[path]
             host = np.ascontiguousarray(layout.to_model(tensor).astype(target.dtype))
-            if mesh is None:
-                array = jax.device_put(host)
-            else:
-                sharding = jax.sharding.NamedSharding(mesh, logical_spec(axes[path], host.shape, mesh, rules))
-                array = jax.make_array_from_callback(host.shape, sharding, lambda index, host=host: host[index])
-            loaded[tuple(int(p) if p.isdigit() else p for p in path.split("/"))] = array
+            spec = None if mesh is None else logical_spec(axes[path], target.shape, mesh, rules)
+            if layer is None:
+                loaded[path] = _place(host, mesh, spec)
+            else:  # one layer of a stacked variable: written into its device array, the host holds one layer
+                if path not in loaded:
+                    loaded[path] = _zeros(target.shape, target.dtype, mesh, spec)
+                loaded[path] = _set_layer(
+                    loaded[path], _place(host, mesh, None if spec is None else P(*spec[1:])), layer
+                )
             del tensor, host
-    nnx.replace_by_pure_dict(state, traverse_util.unflatten_dict(loaded))
+    loaded_tree = {
+        tuple(int(p) if p.isdigit() else p for p in path.split("/")): array for path, array in loaded.items()
+    }
+    nnx.replace_by_pure_dict(state, traverse_util.unflatten_dict(loaded_tree))
     return nnx.merge(graphdef, state)
+
+
+def checkpoint_names(names: NameMap, path: tuple, var: nnx.Variable) -> list[tuple[str, Layout, int | None]]:
+    """(checkpoint name, layout, layer index) of each tensor the variable at ``path`` holds: itself,
+    or one per layer of a stacked variable (``models.stacked``), named by its per-layer path."""
+    shape = tuple(var.get_value().shape)
+    per_layer = stacked.layer_paths(path, var)
+    if per_layer is None:
+        return [(*names.tensor(path_name(path), shape), None)]
+    return [(*names.tensor(path_name(p), shape[1:]), i) for i, p in enumerate(per_layer)]
+
+
+def _place(host: np.ndarray, mesh: jax.sharding.Mesh | None, spec: P | None) -> jax.Array:
+    if mesh is None:
+        return jax.device_put(host)
+    sharding = jax.sharding.NamedSharding(mesh, spec)
+    return jax.make_array_from_callback(host.shape, sharding, lambda index: host[index])
+
+
+def _zeros(shape: tuple[int, ...], dtype: Any, mesh: jax.sharding.Mesh | None, spec: P | None) -> jax.Array:
+    sharding = None if mesh is None else jax.sharding.NamedSharding(mesh, spec)
+    return jax.jit(lambda: jnp.zeros(shape, dtype), out_shardings=sharding)()
+
+
+@functools.partial(jax.jit, donate_argnums=0)
+def _set_layer(stack: jax.Array, layer: jax.Array, index: int) -> jax.Array:
+    return jax.lax.dynamic_update_index_in_dim(stack, layer.astype(stack.dtype), index, 0)
 
 
 # --------------------------------------------------------------------------------------------
 # Writing
 
 
-def _named(state: nnx.State, name_map: NameMap) -> dict[str, tuple[jax.Array, Layout]]:
-    """Checkpoint name -> (model array, layout) of every variable of ``state``."""
+def _named(state: nnx.State, name_map: NameMap) -> dict[str, tuple[jax.Array, Layout, int | None]]:
+    """Checkpoint name -> (model array, layout, layer index in a stacked array or None) of every
+    variable of ``state``."""
     tensors = {}
     for path, var in nnx.to_flat_state(state):
-        value = var.get_value()
-        name, layout = name_map.tensor(path_name(path), tuple(value.shape))
-        tensors[name] = (value, layout)
+        for name, layout, layer in checkpoint_names(name_map, path, var):
+            tensors[name] = (var.get_value(), layout, layer)
     return tensors
 
 
-def _to_host(array: jax.Array, layout: Layout) -> np.ndarray:
-    return np.ascontiguousarray(layout.to_checkpoint(np.asarray(jax.device_get(array))))
+def _to_host(array: jax.Array, layout: Layout, layer: int | None) -> np.ndarray:
+    part = array if layer is None else array[layer]
+    return np.ascontiguousarray(layout.to_checkpoint(np.asarray(jax.device_get(part))))
+
+
+def _nbytes(array: jax.Array, layer: int | None) -> int:
+    return array.size // (1 if layer is None else array.shape[0]) * array.dtype.itemsize
 
 
 def save_pretrained(
@@ -339,7 +381,7 @@ def save_pretrained(
     groups: list[list[str]] = [[]]
     size = 0
     for name in sorted(tensors):
-        nbytes = tensors[name][0].size * tensors[name][0].dtype.itemsize
+        nbytes = _nbytes(tensors[name][0], tensors[name][2])
         if groups[-1] and size + nbytes > max_shard_bytes:
             groups.append([])
             size = 0
@@ -358,7 +400,7 @@ def save_pretrained(
         del shard
     stale = folder / INDEX_FILE
     if len(groups) > 1:
-        total = sum(a.size * a.dtype.itemsize for a, _ in tensors.values())
+        total = sum(_nbytes(a, layer) for a, _, layer in tensors.values())
         index = {
             "metadata": {"total_size": int(total)},
             "weight_map": {name: file for file, group in zip(files, groups) for name in group},
@@ -374,10 +416,13 @@ ADAPTER_CONFIG_FILE, ADAPTER_FILE = "adapter_config.json", "adapter_model.safete
 ADAPTER_PICKLE_FILE = "adapter_model.bin"
 
 
-def _checkpoint_module(name_map: NameMap, path: str, layer: Any) -> str:
-    """The checkpoint name, without ``.weight``, of the linear ``layer`` at model path ``path``."""
-    name, _ = name_map.tensor(f"{path}/kernel", tuple(layer.kernel.get_value().shape))
-    return name.removesuffix(".weight")
+def _checkpoint_modules(name_map: NameMap, path: str, layer: Any) -> list[tuple[str, int | None]]:
+    """(checkpoint name without ``.weight``, layer index or None) of the linear ``layer`` at model
+    path ``path``: one, or one per layer of a stacked linear (``models.stacked``)."""
+    shape = tuple(layer.kernel.get_value().shape[-2:])
+    names = layer_names(path, layer)
+    indices: list[int | None] = [None] if len(names) == 1 and names[0] == path else list(range(len(names)))
+    return [(name_map.tensor(f"{name}/kernel", shape)[0].removesuffix(".weight"), i) for name, i in zip(names, indices)]
 
 
 def save_adapters(
@@ -398,7 +443,7 @@ def save_adapters(
     if any(layer.merged for _, layer in layers):
         raise ValueError("the adapters are merged into the kernels: unmerge them first")
     settings = {
-        (layer.lora_a.get_value().shape[1], layer.scaling, 0.0 if layer.dropout is None else layer.dropout.rate)
+        (layer.lora_a.get_value().shape[-1], layer.scaling, 0.0 if layer.dropout is None else layer.dropout.rate)
         for _, layer in layers
     }
     if len(settings) != 1:
@@ -408,12 +453,14 @@ def save_adapters(
     ((rank, scaling, dropout),) = settings
     tensors, modules = {}, []
     for path, layer in layers:
-        module = name_map.module(_checkpoint_module(name_map, path, layer))
-        modules.append(module)
-        for part, value in (("lora_A", layer.lora_a), ("lora_B", layer.lora_b)):
-            tensors[f"base_model.model.{module}.{part}.weight"] = np.ascontiguousarray(
-                np.asarray(jax.device_get(value.get_value())).T
-            )
+        for checkpoint_module, index in _checkpoint_modules(name_map, path, layer):
+            module = name_map.module(checkpoint_module)
+            modules.append(module)
+            for part, value in (("lora_A", layer.lora_a), ("lora_B", layer.lora_b)):
+                array = value.get_value() if index is None else value.get_value()[index]
+                tensors[f"base_model.model.{module}.{part}.weight"] = np.ascontiguousarray(
+                    np.asarray(jax.device_get(array)).T
+                )
     folder = Path(folder)
     folder.mkdir(parents=True, exist_ok=True)
     _save_safetensors(tensors, folder / ADAPTER_FILE)
@@ -580,7 +627,12 @@ def load_adapters(
     settings = read_adapter_config(folder)
     if lora_layers(model):
         raise ValueError(f"{type(model).__name__} has LoRA adapters already: load the folder's onto the bare model")
-    layers = {_checkpoint_module(name_map, path, layer): (path, layer) for path, layer in linear_layers(model)}
+    # checkpoint module -> (model path, layer, layer index in a stacked linear or None)
+    layers = {
+        module: (path, layer, index)
+        for path, layer in linear_layers(model)
+        for module, index in _checkpoint_modules(name_map, path, layer)
+    }
     names = {module: (name_map.module(module), module) for module in layers}  # both spellings of each
     file = _adapter_file(folder)
     with _open(file) as f:
@@ -613,7 +665,7 @@ def load_adapters(
             problems.append(f"targeted module(s) without adapters: {_listing(bare)}")
     misfits = []
     for module, parts in sorted(found.items()):
-        in_features, out_features = layers[module][1].kernel.get_value().shape
+        in_features, out_features = layers[module][1].kernel.get_value().shape[-2:]
         for part, need in (("A", (settings.rank, in_features)), ("B", (out_features, settings.rank))):
             key = parts.get(part, f"base_model.model.{names[module][0]}.lora_{part}.weight")
             if part not in parts:
@@ -631,17 +683,26 @@ def load_adapters(
     if problems:
         raise CheckpointError(f"adapters {folder} do not fit {model_name}: " + "; ".join(problems))
 
-    paths = {layers[module][0]: parts for module, parts in found.items()}
-    target = "^(?:" + "|".join(re.escape(path) for path in sorted(paths)) + ")$"
+    paths = sorted({layers[module][0] for module in found})
+    target = "^(?:" + "|".join(re.escape(path) for path in paths) + ")$"
     config = LoraConfig(rank=settings.rank, alpha=settings.alpha, dropout=settings.dropout, target=target)
     apply_lora(model, config, rngs=nnx.Rngs(0) if rngs is None else rngs)
     adapted = dict(lora_layers(model))
-    by_key = {key: (path, part) for path, parts in paths.items() for part, key in parts.items()}
+    by_key = {key: (module, part) for module, parts in found.items() for part, key in parts.items()}
+    values = {}  # (path, part) -> the adapter's array, filled one layer at a time for a stacked linear
     for key, tensor in _read(file, sorted(by_key)):
-        path, part = by_key[key]
+        module, part = by_key[key]
+        path, _, index = layers[module]
         variable = adapted[path].lora_a if part == "A" else adapted[path].lora_b
-        variable.set_value(jnp.asarray(tensor.T, dtype=variable.get_value().dtype))
-    log.info("loaded %d LoRA adapters (rank %d, alpha %g) from %s", len(paths), settings.rank, settings.alpha, folder)
+        array = values.get((path, part), jnp.zeros_like(variable.get_value()))
+        tensor = jnp.asarray(tensor.T, dtype=array.dtype)
+        values[path, part] = tensor if index is None else array.at[index].set(tensor)
+    for (path, part), array in values.items():
+        (adapted[path].lora_a if part == "A" else adapted[path].lora_b).set_value(array)
+    partial = sorted({layers[m][0] for m in layers if m not in found and layers[m][0] in adapted})
+    if partial:  # a stacked linear has adapters in every layer: the folder's missing ones are zero (no change)
+        log.info("adapters of %s are zero in the layers %s holds none for", ", ".join(partial), folder)
+    log.info("loaded %d LoRA adapters (rank %d, alpha %g) from %s", len(found), settings.rank, settings.alpha, folder)
     return config
 
 
@@ -710,7 +771,7 @@ class Pretrained:
     def checkpoint_tensors(self) -> dict[str, np.ndarray]:
         """Every tensor ``save_pretrained`` writes, by checkpoint name, as host arrays in PyTorch layout."""
         named = _named(merged_state(self), self.checkpoint_format.name_map(self.config))  # type: ignore[attr-defined]
-        return {name: _to_host(array, layout) for name, (array, layout) in named.items()}
+        return {name: _to_host(*entry) for name, entry in named.items()}
 
     def save_pretrained(self, folder: str | Path, *, max_shard_bytes: int = MAX_SHARD_BYTES) -> Path:
         """Writes ``config.json`` + safetensors that transformers loads, LoRA adapters folded into the

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 from flax import nnx
 
 from affgrasp_jax.config import ConfigError, check_ranges, number
+from affgrasp_jax.models import stacked
 from affgrasp_jax.parallel.logical import declare, path_name
 
 
@@ -74,17 +75,23 @@ class LoRALinear(nnx.Module):
         self.dtype = base.dtype
         self.precision = base.precision
         self.dot_general = base.dot_general
-        in_features, out_features = base.kernel.get_value().shape
+        # stacked layers (models.stacked) have kernels (layers, in, out): one adapter per layer
+        *lead, in_features, out_features = base.kernel.get_value().shape
         param_dtype = base.kernel.get_value().dtype
         # A like a Kaiming-uniform init, B zero: the adapter starts as the identity change
         # the adapters shard like the kernel they change, the rank never split
-        axes_in, axes_out = base.kernel.get_metadata().get("logical_axes", (None, None))
+        *axes_lead, axes_in, axes_out = base.kernel.get_metadata().get("logical_axes", (None,) * (len(lead) + 2))
+        init = nnx.initializers.he_uniform(batch_axis=tuple(range(len(lead))))
         self.lora_a = declare(
-            LoRAParam(nnx.initializers.he_uniform()(rngs.params(), (in_features, rank), param_dtype)),
-            axes_in,
-            "lora_rank",
+            LoRAParam(init(rngs.params(), (*lead, in_features, rank), param_dtype)), *axes_lead, axes_in, "lora_rank"
         )
-        self.lora_b = declare(LoRAParam(jnp.zeros((rank, out_features), param_dtype)), "lora_rank", axes_out)
+        self.lora_b = declare(
+            LoRAParam(jnp.zeros((*lead, rank, out_features), param_dtype)), *axes_lead, "lora_rank", axes_out
+        )
+        kernel = base.kernel.get_metadata()
+        if kernel.get("layer_depth") is not None:  # siblings of the kernel in a stacked layer (models.stacked)
+            for var in (self.lora_a, self.lora_b):
+                var.set_metadata(layer_depth=kernel["layer_depth"], first_layer=kernel.get("first_layer"))
         self.scaling = alpha / rank
         self.dropout = nnx.Dropout(dropout, deterministic=True, rngs=rngs) if dropout > 0 else None
         self.merged = False
@@ -135,15 +142,40 @@ def linear_layers(model: nnx.Module) -> list[tuple[str, nnx.Linear]]:
     return [(path_name(path), node) for path, node in _linears(model)]
 
 
+def layer_names(path: str, layer: nnx.Module) -> list[str]:
+    """The per-layer paths of the linear ``layer`` at ``path``: ``[path]``, or one per layer of a
+    stacked layer (``model/layers/3/self_attn/q_proj``, ``models.stacked``)."""
+    parts = tuple(path.split("/")) + ("kernel",)
+    per_layer = stacked.layer_paths(parts, layer.kernel)
+    return [path] if per_layer is None else [path_name(p[:-1]) for p in per_layer]
+
+
+def _targeted(regex: re.Pattern, path: tuple, layer: nnx.Linear) -> bool:
+    names = layer_names(path_name(path), layer)
+    hits = [bool(regex.search(name)) for name in names]
+    if len(names) > 1 and regex.search(path_name(path)):
+        return True
+    if any(hits) and not all(hits):
+        picked = [name for name, hit in zip(names, hits) if hit]
+        raise ConfigError(
+            f"lora.target {regex.pattern!r} picks {len(picked)} of the {len(names)} stacked layers of "
+            f"{path_name(path)} ({picked[0]}, ...): stacked layers take adapters in all of their layers"
+        )
+    return all(hits)
+
+
 def apply_lora(model: nnx.Module, cfg: LoraConfig, *, rngs: nnx.Rngs) -> list[str]:
     """Wraps every ``nnx.Linear`` whose path matches ``cfg.target``; returns the wrapped paths.
 
-    ``cfg.rank`` 0 wraps nothing; a target that matches no layer is a ``ConfigError``.
+    A stacked linear (``models.stacked``) is matched by its own path (``model/layers/mlp/up_proj``)
+    or by all of its per-layer paths (``model/layers/3/mlp/up_proj``); a target picking only some
+    of its layers is a ``ConfigError``. ``cfg.rank`` 0 wraps nothing; a target that matches no
+    layer is a ``ConfigError``.
     """
     if not cfg.rank:
         return []
     regex = re.compile(cfg.target)
-    targets = [path for path, _ in _linears(model) if regex.search(path_name(path))]
+    targets = [path for path, layer in _linears(model) if _targeted(regex, path, layer)]
     if not targets:
         raise ConfigError(f"lora.target {cfg.target!r} matches no nnx.Linear layer of {type(model).__name__}")
     for path in targets:

@@ -15,10 +15,11 @@ Both model ports declare a logical axis name per dimension of every variable (me
   reads every layer once per token, and a gathered weight would cross the interconnect at every
   token. A rollout mesh's ``fsdp`` axis only splits rows.
 
-A name a table does not list is replicated (norms, head dims, LoRA ranks, conv windows). The
-dimensions take their mesh axes largest first (the first of equals first); a mesh axis a larger
-dimension took, or one whose size does not divide the dimension, is dropped from it
-(``strict=True`` makes the latter an error), so tiny test models run on any mesh. The optimizer
+A name a table does not list is replicated (norms, head dims, LoRA ranks, conv windows, the
+``layers`` axis of stacked layers). The dimensions take their mesh axes largest first (the first
+of equals first); a mesh axis a larger dimension took, or one whose size does not divide the
+dimension, is dropped from it (``strict=True`` makes the latter an error), so tiny test models run
+on any mesh. The optimizer
 state follows its parameter for free: optax keeps the parameters' variables, metadata included, in
 its moments.
 """
@@ -42,6 +43,7 @@ LOGICAL_AXES = frozenset(
     {
         # rows, and a cache's or a sequence's other axes
         "batch",
+        "layers",  # the leading axis of stacked layers (models.stacked): never split
         "length",
         "head_dim",
         # the text decoder

@@ -19,6 +19,16 @@ does not hold (a ``while`` with a data-dependent stop, like the decode loop's) r
 computation (fused computations reuse ``param_0``...), so operand shapes are looked up per
 computation.
 
+HBM bytes (``bytes_accessed``) are counted the same way, for the compiler's cost analysis reads
+every loop body once, which under-counts a scan over stacked layers by its depth. Per instruction
+outside fused computations: its operands' and its result's bytes, as XLA's cost analysis counts
+them; a fusion operand that the fused computation only slices counts as the slices (a layer of a
+stacked weight, not the stack), a fusion or ``dynamic-update-slice`` that updates a buffer in place
+as the update, a ``dynamic-slice`` or ``slice`` as its result read and written, an asynchronous
+copy or collective as its operands read at its ``-start`` and its result written at its ``-done``
+(an asynchronous slice as its result read and written); parameters, constants, tuples, bitcasts
+and control flow move nothing themselves.
+
 Collectives (``collective_bytes``) are counted the same way, loop trips included: per chip, the bytes
 a ring algorithm moves over the interconnect for each ``all-gather``, ``reduce-scatter``,
 ``all-reduce``, ``all-to-all`` and ``collective-permute`` (or its ``-start`` half), from its
@@ -37,6 +47,9 @@ import re
 import numpy as np
 
 _HEADER = re.compile(r"^(ENTRY\s+)?%?([\w.\-]+)\s")
+_NAME = re.compile(r"^\s+(ROOT\s+)?%?([\w.\-]+)\s*=\s*")
+_OP = re.compile(r"\s*([a-z][\w\-]*)\(")
+_ARRAY = re.compile(r"([a-z]\w*)\[([\d,]*)\]")
 _DEFINITION = re.compile(r"^\s+(?:ROOT\s+)?%?([\w.\-]+)\s*=\s*(\w+)\[([\d,]*)\]")
 _DOT = re.compile(r"\bdot\(%?([\w.\-]+),")
 _CONTRACTING = re.compile(r"lhs_contracting_dims=\{([\d,]*)\}")
@@ -76,6 +89,11 @@ class _Computation:
     scalars: dict[str, tuple[str, list[str], str]] = dataclasses.field(default_factory=dict)  # name: op, operands, rest
     root: str = ""  # the root scalar's name (a condition's compare)
     root_tuple: list[str] = dataclasses.field(default_factory=list)
+    # every instruction: (name, op, result bytes, operand names, fused computation it calls or "")
+    instructions: list[tuple[str, str, float, list[str], str]] = dataclasses.field(default_factory=list)
+    parameters: dict[int, str] = dataclasses.field(default_factory=dict)  # parameter number: instruction name
+    root_instruction: str = ""
+    subroutines: list[str] = dataclasses.field(default_factory=list)  # computations run by ``call``
 
     def source(self, name: str) -> str:
         """``name`` through copies and converts: the instruction it is a copy of."""
@@ -124,6 +142,7 @@ def _names(text: str) -> list[str]:
     return [name.strip().lstrip("%") for name in _COMMENT.sub("", text).split(",") if name.strip()]
 
 
+@functools.lru_cache(maxsize=4)
 def _parse(hlo_text: str) -> tuple[dict[str, _Computation], str | None]:
     """Every computation of ``hlo_text`` by name, and the entry computation's name."""
     partitions = _PARTITIONS.search(hlo_text[: hlo_text.find("\n") + 1 or None])
@@ -142,8 +161,51 @@ def _parse(hlo_text: str) -> tuple[dict[str, _Computation], str | None]:
     return computations, entry
 
 
+def _split_instruction(line: str) -> tuple[bool, str, str, str, str, str] | None:
+    """``(root, name, result type, op, operands, attributes)`` of an instruction line, else ``None``."""
+    head = _NAME.match(line)
+    if head is None:
+        return None
+    rest = line[head.end() :]
+    if rest.startswith("("):  # a tuple type: up to its matching parenthesis
+        depth, end = 0, 0
+        for end, char in enumerate(rest):
+            depth += {"(": 1, ")": -1}.get(char, 0)
+            if depth == 0:
+                break
+        type_text, rest = rest[: end + 1], rest[end + 1 :]
+    else:
+        type_text, _, rest = rest.partition(" ")
+    op = _OP.match(rest)
+    if op is None:
+        return None
+    depth, end = 1, op.end()
+    for end in range(op.end(), len(rest)):
+        depth += {"(": 1, ")": -1}.get(rest[end], 0)
+        if depth == 0:
+            break
+    return bool(head.group(1)), head.group(2), type_text, op.group(1), rest[op.end() : end], rest[end + 1 :]
+
+
+def _type_bytes(type_text: str) -> float:
+    """Bytes of every array of a result type (a tuple's summed)."""
+    return sum(_bytes(dtype, _dims(dims)) for dtype, dims in _ARRAY.findall(_COMMENT.sub("", type_text)))
+
+
 def _read_instruction(line: str, computation: _Computation, shapes: dict[str, list[int]], devices: int) -> None:
-    """Adds one instruction line's matmul FLOPs, calls and loop-counter scalars to ``computation``."""
+    """Adds one instruction line's matmul FLOPs, calls, bytes and loop-counter scalars to ``computation``."""
+    parts = _split_instruction(line)
+    if parts is not None:
+        root, name, type_text, op, operands, attributes = parts
+        fused = _CALLED.search(attributes) if op == "fusion" else None
+        computation.instructions.append(
+            (name, op, _type_bytes(type_text), _names(operands), fused.group(1) if fused else "")
+        )
+        if op == "parameter" and operands.strip().isdigit():
+            computation.parameters[int(operands)] = name
+        if op == "call":
+            computation.subroutines.extend(_CALLED.findall(attributes))
+        computation.root_instruction = name if root else computation.root_instruction
     scalar = _SCALAR.match(line)
     if scalar:
         root, name, op, operands, rest = scalar.groups()
@@ -242,6 +304,106 @@ def _totals(hlo_text: str, unknown_trips: int) -> np.ndarray:
 
     if entry is None:
         raise ValueError("the HLO text has no ENTRY computation: it is not a compiled program's")
+    return total(entry, True)
+
+
+# instructions that move no bytes themselves (control flow runs its computations, counted apart)
+_FREE = frozenset(
+    {
+        "parameter",
+        "constant",
+        "get-tuple-element",
+        "tuple",
+        "bitcast",
+        "while",
+        "conditional",
+        "call",
+        "after-all",
+        "partition-id",
+        "replica-id",
+        "opt-barrier",
+        "add-dependency",
+    }
+)
+_SLICES = frozenset({"dynamic-slice", "slice"})
+
+
+def _fusion_bytes(fused: _Computation, operands: list[float]) -> float:
+    """Bytes a fusion of ``fused`` with operands of ``operands`` bytes reads and writes (module docstring)."""
+    sizes = {name: size for name, _, size, _, _ in fused.instructions}
+    ops = {name: (op, args) for name, op, _, args, _ in fused.instructions}
+    uses: dict[str, list[tuple[str, int, float]]] = {}
+    for _, op, size, args, _ in fused.instructions:
+        for position, arg in enumerate(args):
+            uses.setdefault(arg, []).append((op, position, size))
+    total = 0.0
+    for index, full in enumerate(operands):
+        used = uses.get(fused.parameters.get(index, ""), [])
+        if used and all(op in _SLICES and position == 0 for op, position, _ in used):
+            total += sum(size for _, _, size in used)  # only the slices are read
+        elif not (used and all(op == "dynamic-update-slice" and position == 0 for op, position, _ in used)):
+            total += full  # (a buffer updated in place is not read)
+
+    def written(name: str) -> float:
+        op, args = ops.get(name, ("", []))
+        if op == "tuple":
+            return sum(written(arg) for arg in args)
+        if op == "dynamic-update-slice" and len(args) > 1:
+            return sizes.get(args[1], 0.0)
+        return sizes.get(name, 0.0)
+
+    return total + written(fused.root_instruction)
+
+
+def _own_bytes(computation: _Computation, computations: dict[str, _Computation]) -> float:
+    """HBM bytes of ``computation``'s own instructions, once (module docstring)."""
+    sizes = {name: size for name, _, size, _, _ in computation.instructions}
+    total = 0.0
+    for _, op, size, args, fused in computation.instructions:
+        if op in _FREE or op == "slice-start":
+            continue
+        if op.endswith("-start"):  # an asynchronous copy or collective reads its operands here
+            total += sum(sizes.get(arg, 0.0) for arg in args)
+        elif op == "slice-done" or op in _SLICES:
+            total += 2 * size
+        elif op.endswith("-done"):  # ... and writes its result here
+            total += size
+        elif op == "dynamic-update-slice":
+            total += 2 * sizes.get(args[1], 0.0) if len(args) > 1 else 0.0
+        elif op == "fusion" and fused in computations:
+            total += _fusion_bytes(computations[fused], [sizes.get(arg, 0.0) for arg in args])
+        else:
+            total += size + sum(sizes.get(arg, 0.0) for arg in args)
+    return total
+
+
+def bytes_accessed(hlo_text: str, unknown_trips: int = 1, *, loops: bool = True) -> float:
+    """HBM bytes one chip reads and writes in one run of ``hlo_text`` (module docstring): loop bodies
+    times their trip counts, as ``matmul_flops`` counts them, the larger branch of a conditional.
+
+    ``loops=False`` counts every loop body once, as XLA's cost analysis does (on the CPU compiler
+    the two then agree; the TPU compiler's cost model is its own).
+    """
+    computations, entry = _parse(hlo_text)
+    if entry is None:
+        raise ValueError("the HLO text has no ENTRY computation: it is not a compiled program's")
+
+    @functools.lru_cache(maxsize=None)
+    def total(name: str, top: bool) -> float:
+        computation = computations.get(name)
+        if computation is None:
+            return 0.0
+        count = _own_bytes(computation, computations) + sum(total(callee, False) for callee in computation.subroutines)
+        for body, condition, trips in computation.loops:
+            if trips is None:
+                trips = _loop_trips(computations, body, condition)
+            if not loops:
+                trips = 1
+            count += (trips if trips is not None else unknown_trips if top else 1) * total(body, False)
+        for branches in computation.branches:
+            count += max(total(branch, False) for branch in branches)
+        return count
+
     return total(entry, True)
 
 

@@ -10,13 +10,14 @@ copy), the decode cache buffer (kept by the engine between iterations) during th
 fits when that total leaves ``margin`` of the chip's HBM free.
 
 Time is a roofline per program and device: ``max(FLOPs / peak FLOP/s, bytes accessed / HBM
-bandwidth)``. Bytes and FLOPs are XLA's cost analysis times the loop repeats (XLA counts a loop
-body once: the decode loop runs once per new token, the update's scan once per micro-batch;
-scaling the whole program also scales the little outside the loop); the FLOPs are at least the
-programs' own matmul FLOPs (``hlo.matmul_flops``, which counts every loop's trips, the windowed
-einsums' too: XLA's count misses all but one trip of those). XLA's bytes count those loop
-bodies once as well; on the program measured in docs/results/plan.md they came out no smaller than
-with the windowed einsums turned off, and nothing here corrects them.
+bandwidth)``. XLA's cost analysis counts every loop body once: the decode loop (once per new
+token), the update's scan over micro-batches, the TPU compiler's windowed einsums, and the scans
+over the stacked layers, whose bodies are most of every program. Bytes are therefore counted from
+the HLO (``hlo.bytes_accessed``: per instruction as XLA's cost analysis counts them, equal to it
+on the CPU compiler, with every loop's trips, the decode loop's ``repeats``); XLA's own figure,
+every body once, is kept beside it (``xla_bytes_accessed``). FLOPs are XLA's times the repeats,
+and at least the programs' own matmul FLOPs (``hlo.matmul_flops``, which counts every loop's
+trips too).
 
 Collectives: the bytes each chip moves over the interconnect (``hlo.collective_bytes``, every loop
 trip counted) at the chip's ICI bandwidth give ``collective_s``. The iteration is reported two
@@ -35,7 +36,7 @@ import re
 from typing import Any
 
 from affgrasp_jax.plan.chips import Topology
-from affgrasp_jax.plan.hlo import collective_bytes, matmul_flops
+from affgrasp_jax.plan.hlo import bytes_accessed, collective_bytes, matmul_flops
 from affgrasp_jax.plan.programs import Compiled, Policy
 from affgrasp_jax.train.flops import grpo_iteration_flops
 from affgrasp_jax.train.grpo import GrpoTrainConfig
@@ -88,6 +89,7 @@ def refused_figures(program: Compiled, resident_bytes: int) -> dict[str, Any]:
         "flops": None,
         "matmul_flops": None,
         "bytes_accessed": None,
+        "xla_bytes_accessed": None,
         "compute_s": None,
         "memory_s": None,
         "time_s": None,
@@ -114,7 +116,7 @@ def program_figures(program: Compiled, resident_bytes: int, topology: Topology, 
     total = peak + resident_bytes
     chip = topology.chip
     cost = _cost(program.executable)
-    flops, accessed = cost["flops"] * program.repeats, cost["bytes_accessed"] * program.repeats
+    flops, accessed = cost["flops"] * program.repeats, bytes_accessed(program.hlo, program.repeats)
     matmuls = matmul_flops(program.hlo, program.repeats)
     compute_s = max(flops, matmuls) / chip.peak_flops if chip.peak_flops else None
     memory_s = accessed / chip.hbm_bandwidth if chip.hbm_bandwidth else None
@@ -137,6 +139,7 @@ def program_figures(program: Compiled, resident_bytes: int, topology: Topology, 
         "flops": flops,
         "matmul_flops": matmuls,
         "bytes_accessed": accessed,
+        "xla_bytes_accessed": cost["bytes_accessed"],
         "compute_s": compute_s,
         "memory_s": memory_s,
         "time_s": time_s,

@@ -104,15 +104,16 @@ def text_forward_flops(
 def lora_flops(config: Qwen2_5_VLConfig, rank: int, target_regex: str, tokens: float) -> float:
     """Matmul FLOPs of the LoRA products ``(x A) B`` over ``tokens`` positions, forward only.
 
-    Counts the text-decoder projections whose path (``model/layers/3/self_attn/q_proj``, as
-    ``lora.apply_lora`` matches them) ``target_regex`` finds, with adapters of ``rank``.
+    Counts the text-decoder projections whose path ``target_regex`` finds as ``lora.apply_lora``
+    matches the stacked layers: the stacked path (``model/layers/self_attn/q_proj``) or the
+    per-layer one (``model/layers/3/self_attn/q_proj``), with adapters of ``rank``.
     """
     regex = re.compile(target_regex)
     per_token = sum(
         2 * rank * (fan_in + fan_out)
         for layer in range(config.text.num_hidden_layers)
         for name, (fan_in, fan_out) in _projections(config).items()
-        if regex.search(f"model/layers/{layer}/{name}")
+        if regex.search(f"model/layers/{name}") or regex.search(f"model/layers/{layer}/{name}")
     )
     return float(per_token * tokens)
 

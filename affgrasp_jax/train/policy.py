@@ -55,8 +55,10 @@ EVAL_FILE = "eval.json"
 
 def model_config(cfg: PolicyRunConfig) -> Qwen2_5_VLConfig:
     """The policy's model config: ``cfg.model``'s ``config.json`` (no weights read) or ``cfg.model_preset``,
-    with the run's ``remat`` and ``dtype``."""
-    overrides = {"remat": cfg.remat} | ({} if cfg.dtype is None else {"dtype": cfg.dtype})
+    with the run's ``remat``, ``scan_layers`` and ``dtype``."""
+    overrides = {"remat": cfg.remat, "scan_layers": cfg.scan_layers} | (
+        {} if cfg.dtype is None else {"dtype": cfg.dtype}
+    )
     base = read_config(cfg.model, from_hf_config) if cfg.model else C.preset(Qwen2_5_VLConfig, cfg.model_preset)
     return dataclasses.replace(base, **overrides)
 

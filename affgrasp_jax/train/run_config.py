@@ -74,7 +74,8 @@ class PolicyRunConfig(RunConfig):
     ``model`` comes with its tokenizer (or ``tokenizer``, a folder); without a ``model``, the
     synthetic data's own tokenizer (``data.synthetic.tokenizer``). ``dtype`` sets the compute dtype
     (``bfloat16``: mixed precision over float32 parameters), ``remat`` rematerialises each decoder
-    layer in the backward pass. ``segment`` is how the model is asked (image square, user-turn
+    layer in the backward pass, ``scan_layers`` runs the stacked layers as one loop (false: unrolled,
+    the same numbers at a longer compile). ``segment`` is how the model is asked (image square, user-turn
     template, answer schema) and, with its ``max_new_tokens``, how the held-out greedy answers are
     drawn; ``rewards`` score them; ``eval_limit`` > 0 evaluates only the first samples of
     ``eval_subset`` (empty ``eval_subset``: no held-out evaluation). ``export``: ``merged`` writes
@@ -87,6 +88,7 @@ class PolicyRunConfig(RunConfig):
     tokenizer: str = ""
     dtype: str | None = None
     remat: bool = False
+    scan_layers: bool = True
     eval_limit: int = 0
     segment: SegmentConfig = dataclasses.field(default_factory=SegmentConfig)
     rewards: RewardConfig = dataclasses.field(default_factory=RewardConfig)

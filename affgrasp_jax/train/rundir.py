@@ -23,7 +23,7 @@ from affgrasp_jax.train.checkpoint import has_checkpoints
 log = logging.getLogger(__name__)
 
 
-MAY_CHANGE = ("mesh", "rollout_mesh", "tensorboard", "wandb", "wandb_project", "wandb_mode")
+MAY_CHANGE = ("mesh", "rollout_mesh", "scan_layers", "tensorboard", "wandb", "wandb_project", "wandb_mode")
 
 
 def check_resumable(cfg: Any, ckpt_dir: str | Path, may_change: Sequence[str] = MAY_CHANGE) -> bool:

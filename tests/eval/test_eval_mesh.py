@@ -42,8 +42,8 @@ SCRIPT = textwrap.dedent(
         got = answer(self, images, texts)
         responses.extend(got)
         # the decode cache of the call just made: its rows (padded to the data axes) and their devices
-        cache = list(self.engine._buffers.values())[-1].keys[0]
-        caches.append([cache.shape[0], len(cache.sharding.device_set)])
+        cache = list(self.engine._buffers.values())[-1].keys  # (layers, rows, ...)
+        caches.append([cache.shape[1], len(cache.sharding.device_set)])
         return got
 
     responder.QwenResponder.__call__ = recorded

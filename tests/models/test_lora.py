@@ -67,8 +67,11 @@ def _logits(model, inputs):
 def test_pattern_selects_layers(setup):
     model, _, _, _, wrapped = setup
     cfg = model.config
-    assert len(wrapped) == 2 * cfg.text.num_hidden_layers + cfg.vision.depth
-    assert all(p.endswith(("q_proj", "v_proj", "qkv")) for p in wrapped)
+    # the stacked layers' paths, each adapted in every layer
+    assert wrapped == ["model/layers/self_attn/q_proj", "model/layers/self_attn/v_proj", "visual/blocks/attn/qkv"]
+    per_layer = [name for path, layer in lora.lora_layers(model) for name in lora.layer_names(path, layer)]
+    assert len(per_layer) == 2 * cfg.text.num_hidden_layers + cfg.vision.depth
+    assert "model/layers/1/self_attn/v_proj" in per_layer and "visual/blocks/0/attn/qkv" in per_layer
     assert len(lora.lora_layers(model)) == len(wrapped)
 
 
@@ -76,7 +79,9 @@ def test_text_pattern_wraps_every_decoder_projection():
     cfg = preset(Qwen2_5_VLConfig, "tiny")
     model = Qwen2_5_VLForConditionalGeneration(cfg, rngs=nnx.Rngs(0))
     wrapped = lora.apply_lora(model, lora.LoraConfig(rank=2, target=TEXT_LORA_TARGET), rngs=nnx.Rngs(1))
-    assert len(wrapped) == 7 * cfg.text.num_hidden_layers and all(p.startswith("model/layers/") for p in wrapped)
+    assert len(wrapped) == 7 and all(p.startswith("model/layers/") for p in wrapped)
+    (_, q_proj), *_ = (item for item in lora.lora_layers(model) if item[0].endswith("q_proj"))
+    assert q_proj.lora_a.get_value().shape == (cfg.text.num_hidden_layers, cfg.text.hidden_size, 2)
 
 
 def test_unknown_target_is_an_error_and_rank_zero_wraps_nothing():
@@ -204,9 +209,10 @@ def test_adapters_alone_are_a_peft_folder_that_adds_up_to_the_merged_export(setu
     folder = model.save_adapters(tmp_path / "adapters")
     config = json.loads((folder / "adapter_config.json").read_text())
     assert config["peft_type"] == "LORA" and config["r"] == 4 and config["lora_alpha"] == 8.0
-    assert len(config["target_modules"]) == len(wrapped)
+    cfg = model.config
+    assert len(config["target_modules"]) == 2 * cfg.text.num_hidden_layers + cfg.vision.depth  # one per layer
     adapters = load_file(folder / "adapter_model.safetensors")
-    assert len(adapters) == 2 * len(wrapped)
+    assert len(adapters) == 2 * len(config["target_modules"])
     merged = model.checkpoint_tensors()
     names = model.checkpoint_format.name_map(model.config)
     for module in config["target_modules"]:  # transformers' module names (model.language_model...)

@@ -136,7 +136,7 @@ def test_a_peft_folder_loads_onto_our_model_with_peft_merged_logits(peft_folder)
     loaded = ours.load_adapters(adapters)
     # rsLoRA scales by alpha / sqrt(r) = 4: alpha 16 at rank 4 in our convention; dropout kept for training
     assert (loaded.rank, loaded.alpha, loaded.dropout) == (4, 16.0, pytest.approx(0.1))
-    paths = [path for path, _ in lora.lora_layers(ours)]
+    paths = [name for path, layer in lora.lora_layers(ours) for name in lora.layer_names(path, layer)]
     assert len(paths) == 2 * 4 + 2 * 2  # q, v, o, down of 2 decoder layers; qkv, down of 2 vision blocks
     assert "visual/blocks/1/attn/qkv" in paths and "model/layers/0/self_attn/k_proj" not in paths
     assert np.abs(merged - plain).max() > 1e-2  # the adapters change the logits
@@ -287,3 +287,24 @@ def test_eval_and_predict_take_adapters_and_name_a_bad_folder(policy_adapters, s
         assert C.load_file(out / "config.yaml")["adapters"] == str(bad)
     assert main([*runs["eval"], "--mode", "mean_box", "--adapters", str(folder), "--out", str(tmp_path / "f")]) == 2
     assert "adapters load onto the model, which mode=mean_box does not run" in capsys.readouterr().err
+
+
+def test_a_peft_folder_with_adapters_in_some_layers_loads_onto_the_stacked_layers(tmp_path):
+    """``layers_to_transform`` leaves layer 1 without adapters: ours holds a zero adapter there (zero A and B,
+    so it changes nothing and gets no gradient) and gives peft's merged logits."""
+    torch.manual_seed(1)
+    base = transformers.Qwen2_5_VLForConditionalGeneration(tiny_qwen_config(tie=False))
+    base.save_pretrained(tmp_path / "base")
+    config = peft.LoraConfig(
+        r=2, lora_alpha=4, target_modules=["q_proj", "down_proj"], layers_to_transform=[0], init_lora_weights=False
+    )
+    adapted = peft.get_peft_model(base, config)
+    adapted.save_pretrained(tmp_path / "adapters")
+    merged = torch_logits(adapted.merge_and_unload())
+    ours = Qwen2_5_VLForConditionalGeneration.from_pretrained(tmp_path / "base")
+    ours.load_adapters(tmp_path / "adapters")
+    layers = dict(lora.lora_layers(ours))
+    q = layers["model/layers/self_attn/q_proj"]
+    assert np.abs(np.asarray(q.lora_b.get_value()[0])).max() > 0
+    assert not np.asarray(q.lora_a.get_value()[1]).any() and not np.asarray(q.lora_b.get_value()[1]).any()
+    np.testing.assert_allclose(our_logits(ours), merged, atol=1e-5, rtol=0)

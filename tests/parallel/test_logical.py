@@ -62,13 +62,14 @@ def test_every_variable_of_both_ports_names_its_axes(build):
 @pytest.mark.parametrize(
     ("path", "training", "rollout"),
     [
-        ("model/layers/0/self_attn/q_proj/kernel", P("fsdp", "tensor"), P(None, "tensor")),
-        ("model/layers/0/self_attn/q_proj/bias", P(("fsdp", "tensor")), P("tensor")),
-        ("model/layers/0/self_attn/o_proj/kernel", P(("fsdp", "tensor"), None), P("tensor", None)),
-        ("model/layers/0/mlp/down_proj/kernel", P(("fsdp", "tensor"), None), P("tensor", None)),
-        ("model/layers/0/self_attn/q_proj/lora_a", P("fsdp", None), P(None, None)),
-        ("model/layers/0/self_attn/q_proj/lora_b", P(None, ("fsdp", "tensor")), P(None, "tensor")),
-        ("visual/blocks/0/attn/qkv/kernel", P(None, ("fsdp", "tensor")), P(None, "tensor")),
+        # stacked layers: the leading layers axis is never split
+        ("model/layers/self_attn/q_proj/kernel", P(None, "fsdp", "tensor"), P(None, None, "tensor")),
+        ("model/layers/self_attn/q_proj/bias", P(None, ("fsdp", "tensor")), P(None, "tensor")),
+        ("model/layers/self_attn/o_proj/kernel", P(None, ("fsdp", "tensor"), None), P(None, "tensor", None)),
+        ("model/layers/mlp/down_proj/kernel", P(None, ("fsdp", "tensor"), None), P(None, "tensor", None)),
+        ("model/layers/self_attn/q_proj/lora_a", P(None, "fsdp", None), P(None, None, None)),
+        ("model/layers/self_attn/q_proj/lora_b", P(None, None, ("fsdp", "tensor")), P(None, None, "tensor")),
+        ("visual/blocks/attn/qkv/kernel", P(None, None, ("fsdp", "tensor")), P(None, None, "tensor")),
         ("visual/merger/fc2/kernel", P(("fsdp", "tensor"), None), P("tensor", None)),
         ("model/embed_tokens/weight", P(("fsdp", "tensor"), None), P("tensor", None)),
         ("lm_head/weight", P(("fsdp", "tensor"), None), P("tensor", None)),

@@ -152,6 +152,7 @@ def test_text_forward_matches_xla_cost_analysis():
             rope_theta=1e4,
             mrope_section=(4, 4, 8),
         ),
+        scan_layers=False,  # XLA's cost analysis counts a loop body once: the layers unrolled
     )
     graphdef, state = nnx.split(Qwen2_5_VLForConditionalGeneration(cfg, rngs=nnx.Rngs(0)))
     rows, length = 2, 32
@@ -179,6 +180,7 @@ def test_vision_matches_xla_cost_analysis():
             fullatt_block_indexes=(1,),
             out_hidden_size=64,
         ),
+        scan_layers=False,  # XLA's cost analysis counts a loop body once: the blocks unrolled
     )
     graphdef, state = nnx.split(Qwen2_5_VLForConditionalGeneration(cfg, rngs=nnx.Rngs(0)))
     layout = layout_as_arrays(vision_layout(np.asarray([[1, 8, 8]]), cfg.vision))

@@ -505,7 +505,7 @@ def test_full_fine_tuning_keeps_the_starting_weights_as_the_kl_reference(first_r
         # base weights trained, the vision tower's too
         assert (
             moved[("visual", "merger", "fc1", "kernel")] > 0
-            and moved[("model", "layers", 0, "mlp", "up_proj", "kernel")] > 0
+            and moved[("model", "layers", "mlp", "up_proj", "kernel")] > 0
         )
 
         def logps(*states):

@@ -71,6 +71,9 @@ class Qwen2_5_VLConfig:
 
     ``remat`` recomputes each decoder layer's activations in the backward pass (gradient
     checkpointing) instead of keeping them: less memory for training, same numbers.
+    ``scan_layers`` runs the stacked decoder layers and vision blocks as one loop each (one layer
+    in the compiled program); off, the loop is unrolled (the same parameters and numbers, a layer
+    body per layer: longer compiles).
     """
 
     vision: VisionConfig = VisionConfig()
@@ -83,6 +86,7 @@ class Qwen2_5_VLConfig:
     dtype: str = "float32"
     param_dtype: str = "float32"
     remat: bool = False
+    scan_layers: bool = True
 
     def __post_init__(self) -> None:
         normalize_dtype_fields(self)

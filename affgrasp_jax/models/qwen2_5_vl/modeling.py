@@ -26,7 +26,7 @@ from .text import KVCache, TextModel
 from .vision import VisionLayout, VisionTransformer, layout_as_arrays, vision_layout
 
 # LoRA targets (``LoraConfig.target``): every projection of the text decoder, the vision tower frozen
-TEXT_LORA_TARGET = r"^model/layers/\d+/(self_attn/(q|k|v|o)_proj|mlp/(gate|up|down)_proj)$"
+TEXT_LORA_TARGET = r"^model/layers/(self_attn/(q|k|v|o)_proj|mlp/(gate|up|down)_proj)$"
 
 
 @struct.dataclass
@@ -124,8 +124,12 @@ class Qwen2_5_VLForConditionalGeneration(nnx.Module, Pretrained):
     def __init__(self, config: Qwen2_5_VLConfig, *, rngs: nnx.Rngs) -> None:
         self.config = config
         dtype, param_dtype = jnp.dtype(config.dtype), jnp.dtype(config.param_dtype)
-        self.visual = VisionTransformer(config.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-        self.model = TextModel(config.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs, remat=config.remat)
+        self.visual = VisionTransformer(
+            config.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs, scan=config.scan_layers
+        )
+        self.model = TextModel(
+            config.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs, remat=config.remat, scan=config.scan_layers
+        )
         t = config.text
         self.lm_head = (
             None

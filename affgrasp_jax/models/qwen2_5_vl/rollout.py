@@ -233,8 +233,8 @@ def left_pad(
     )
 
 
-# a layer's KV cache (rows, kv heads, slots, head dim)
-CACHE_AXES = ("batch", "kv_heads", "length", "head_dim")
+# the KV cache: (layers, rows, kv heads, slots, head dim)
+CACHE_AXES = ("layers", "batch", "kv_heads", "length", "head_dim")
 
 
 class RolloutEngine:
@@ -286,12 +286,11 @@ class RolloutEngine:
     def _constrain_cache(self, cache: KVCache) -> KVCache:
         if self.mesh is None:
             return cache
-        sharding = named(self.mesh, CACHE_AXES, cache.keys[0].shape, self.rules)
-
-        def place(arrays):
-            return tuple(jax.lax.with_sharding_constraint(a, sharding) for a in arrays)
-
-        return cache.replace(keys=place(cache.keys), values=place(cache.values))
+        sharding = named(self.mesh, CACHE_AXES, cache.keys.shape, self.rules)
+        return cache.replace(
+            keys=jax.lax.with_sharding_constraint(cache.keys, sharding),
+            values=jax.lax.with_sharding_constraint(cache.values, sharding),
+        )
 
     def _prefill(self, states, input_ids, attention_mask, position_ids, pixel_values, vision_layout):
         """Last-position float32 logits (B, V) and the prompt's KV cache (B rows, prompt-length slots)."""
@@ -317,7 +316,7 @@ class RolloutEngine:
         ``logits`` (B, V), ``prompt_cache`` and ``prompt_mask`` (B, S) are per prompt;
         ``next_position`` (B*G,) is the M-RoPE position of the first new token; ``keys`` (B*G,).
         """
-        self._traced("decode", buffer.keys[0].shape)
+        self._traced("decode", buffer.keys.shape)
         cfg, group = self.config, self.config.group_size
         rows, n = keys.shape[0], cfg.max_new_tokens
         stop = jnp.asarray(cfg.stop_token_ids or (-1,), jnp.int32)
@@ -368,9 +367,8 @@ class RolloutEngine:
 
     def _buffer_shardings(self, cache: KVCache) -> KVCache:
         """Where the decode cache ``cache`` (concrete or abstract) lives on the mesh."""
-        sharding = named(self.mesh, CACHE_AXES, cache.keys[0].shape, self.rules)
-        layers = (sharding,) * len(cache.keys)
-        return KVCache(keys=layers, values=layers, index=NamedSharding(self.mesh, P()))
+        sharding = named(self.mesh, CACHE_AXES, cache.keys.shape, self.rules)
+        return KVCache(keys=sharding, values=sharding, index=NamedSharding(self.mesh, P()))
 
     def _buffer(self, rows: int, slots: int) -> KVCache:
         """The decode cache of this shape: reused across calls (each decode donates and returns it)."""

@@ -6,6 +6,7 @@ import jax
 import jax.numpy as jnp
 from flax import nnx, struct
 
+from affgrasp_jax.models import stacked
 from affgrasp_jax.parallel.logical import declare
 
 from .config import TextConfig
@@ -18,34 +19,31 @@ class SharedPrefix:
     """Keys and values of B prompts, each shared by ``group`` consecutive rows of a decode cache.
 
     A GRPO rollout decodes G samples of every prompt: the prompt's keys and values are kept once
-    per prompt (per layer ``(B, kv_heads, prompt_len, head_dim)``) instead of G times, so the cache
+    per prompt (``(layers, B, kv_heads, prompt_len, head_dim)``) instead of G times, so the cache
     is smaller and every decode step reads the prompt part once per group. ``mask`` ``(B,
-    prompt_len)`` is 1 on the prompt's real (not padding) tokens. ``layer(i)`` is layer i's view,
-    with single arrays as ``keys`` and ``values``.
+    prompt_len)`` is 1 on the prompt's real (not padding) tokens. Inside a layer ``keys`` and
+    ``values`` are that layer's ``(B, kv_heads, prompt_len, head_dim)``.
     """
 
-    keys: tuple[jax.Array, ...] | jax.Array
-    values: tuple[jax.Array, ...] | jax.Array
+    keys: jax.Array
+    values: jax.Array
     mask: jax.Array
     group: int = struct.field(pytree_node=False)
-
-    def layer(self, i: int) -> "SharedPrefix":
-        return self.replace(keys=self.keys[i], values=self.values[i])
 
 
 @struct.dataclass
 class KVCache:
     """Keys and values of every layer and the next write slot.
 
-    One array per layer, ``(B, kv_heads, max_len, head_dim)``: head-major, so that a decode step's
-    attention reads each head's keys as one contiguous block, and per layer, so that writing a
-    token updates that layer's array in place and reading it needs no slice of an all-layer array.
+    ``(layers, B, kv_heads, max_len, head_dim)``, stacked like the layers that write them: head-major,
+    so that a decode step's attention reads each head's keys as one contiguous block. A layer writes
+    its new tokens into the stacked array in place (the array travels through the layers' scan).
     ``prefix``, when set, holds keys and values every row also attends to, before its own slots
     (the prompts of a group rollout).
     """
 
-    keys: tuple[jax.Array, ...]
-    values: tuple[jax.Array, ...]
+    keys: jax.Array
+    values: jax.Array
     index: jax.Array  # int32 scalar: slot where the next tokens are written
     prefix: SharedPrefix | None = None
 
@@ -53,27 +51,25 @@ class KVCache:
     def init(
         cls, cfg: TextConfig, batch: int, max_len: int, dtype=jnp.float32, prefix: SharedPrefix | None = None
     ) -> "KVCache":
-        shape = (batch, cfg.num_key_value_heads, max_len, cfg.head_dim)
-        layers = range(cfg.num_hidden_layers)
+        shape = (cfg.num_hidden_layers, batch, cfg.num_key_value_heads, max_len, cfg.head_dim)
         return cls(
-            keys=tuple(jnp.zeros(shape, dtype) for _ in layers),
-            values=tuple(jnp.zeros(shape, dtype) for _ in layers),
-            index=jnp.zeros((), jnp.int32),
-            prefix=prefix,
+            keys=jnp.zeros(shape, dtype), values=jnp.zeros(shape, dtype), index=jnp.zeros((), jnp.int32), prefix=prefix
         )
 
     @property
     def max_len(self) -> int:
         """Slots per row (not counting a shared prefix)."""
-        return self.keys[0].shape[2]
+        return self.keys.shape[3]
 
 
 @struct.dataclass
 class LayerCache:
-    """One layer's view of a ``KVCache``: its key/value arrays, the write slot and its shared prefix."""
+    """One layer's view of a ``KVCache``: the stacked key/value arrays, this layer's index in them,
+    the write slot and this layer's shared prefix."""
 
     keys: jax.Array
     values: jax.Array
+    layer: jax.Array
     slot: jax.Array
     prefix: SharedPrefix | None
 
@@ -97,8 +93,9 @@ class Attention(nnx.Module):
     ) -> tuple[jax.Array, tuple[jax.Array, jax.Array] | None]:
         """``mask`` (B, T, K) says which of the K keys (own cache slots, or the T inputs) each query sees.
 
-        With ``cached`` the new keys and values are written at its slot into this layer's arrays,
-        which are returned; queries see the shared prefix (if any), then the own slots.
+        With ``cached`` the new keys and values are written at its slot into this layer's part of
+        the stacked arrays, which are returned; queries see the shared prefix (if any), then the
+        own slots.
         """
         b, t, _ = x.shape
         q = apply_rotary(self.q_proj(x).reshape(b, t, self.num_heads, self.head_dim), cos, sin)
@@ -107,10 +104,12 @@ class Attention(nnx.Module):
         new_cache = prefix = None
         if cached is not None:
             zero = jnp.zeros((), jnp.int32)
-            where = (zero, zero, cached.slot, zero)
-            k = jax.lax.dynamic_update_slice(cached.keys, k.astype(cached.keys.dtype), where)
-            v = jax.lax.dynamic_update_slice(cached.values, v.astype(cached.values.dtype), where)
-            new_cache = (k, v)
+            where = (cached.layer, zero, zero, cached.slot, zero)
+            keys = jax.lax.dynamic_update_slice(cached.keys, k[None].astype(cached.keys.dtype), where)
+            values = jax.lax.dynamic_update_slice(cached.values, v[None].astype(cached.values.dtype), where)
+            new_cache = (keys, values)
+            k = jax.lax.dynamic_index_in_dim(keys, cached.layer, keepdims=False)
+            v = jax.lax.dynamic_index_in_dim(values, cached.layer, keepdims=False)
             prefix = cached.prefix
         q = q.reshape(b, t, self.num_kv, self.num_heads // self.num_kv, self.head_dim)
         out = grouped_attention(q, k.astype(x.dtype), v.astype(x.dtype), mask, self.head_dim**-0.5, prefix)
@@ -185,15 +184,22 @@ class Embedding(nnx.Module):
 
 
 class TextModel(nnx.Module):
-    """Embeddings, decoder layers and the final norm (the checkpoint's ``model.*``)."""
+    """Embeddings, decoder layers and the final norm (the checkpoint's ``model.*``).
 
-    def __init__(self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, remat: bool = False) -> None:
+    The layers are stacked (``models.stacked``) and run by one scan; ``scan=False`` unrolls that
+    loop (the same computation and parameters). ``remat`` recomputes each layer's activations in
+    the backward pass.
+    """
+
+    def __init__(
+        self, cfg: TextConfig, *, dtype, param_dtype, rngs: nnx.Rngs, remat: bool = False, scan: bool = True
+    ) -> None:
         self.cfg = cfg
         self.dtype = dtype
-        self.remat = remat
+        self.remat, self.scan = remat, scan
         self.embed_tokens = Embedding(cfg.vocab_size, cfg.hidden_size, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-        self.layers = nnx.List(
-            [DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs) for _ in range(cfg.num_hidden_layers)]
+        self.layers = stacked.stack(
+            lambda r: DecoderLayer(cfg, dtype=dtype, param_dtype=param_dtype, rngs=r), cfg.num_hidden_layers, rngs
         )
         self.norm = RMSNorm(cfg.hidden_size, cfg.rms_norm_eps, param_dtype=param_dtype)
 
@@ -217,41 +223,27 @@ class TextModel(nnx.Module):
         cos, sin = mrope_cos_sin(
             position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.cfg.mrope_section, self.dtype
         )
-        x = inputs_embeds
-        hidden = [x] if output_hidden_states else None
-        keys, values = [], []
-        run = _run_layer_remat if self.remat else _run_layer
-        for i, layer in enumerate(self.layers):
+        prefix = None if cache is None else cache.prefix
+        layer_ids = jnp.arange(self.cfg.num_hidden_layers, dtype=jnp.int32)
+        prefixes = None if prefix is None else (prefix.keys, prefix.values)
+
+        def body(layer: DecoderLayer, carry, xs):
+            x, kv = carry
+            i, layer_prefix = xs
             cached = None
-            if cache is not None:
-                prefix = None if cache.prefix is None else cache.prefix.layer(i)
-                cached = LayerCache(keys=cache.keys[i], values=cache.values[i], slot=start, prefix=prefix)
-            x, kv = run(layer, x, cos, sin, mask, cached)
             if kv is not None:
-                keys.append(kv[0])
-                values.append(kv[1])
-            if hidden is not None:
-                hidden.append(x)
-        x = self.norm(x)
-        if hidden is not None:
-            hidden[-1] = x  # transformers reports the last layer's output after the final norm
-        new_cache = None if cache is None else cache.replace(keys=tuple(keys), values=tuple(values), index=start + t)
-        return x, None if hidden is None else tuple(hidden), new_cache
+                view = None if layer_prefix is None else prefix.replace(keys=layer_prefix[0], values=layer_prefix[1])
+                cached = LayerCache(keys=kv[0], values=kv[1], layer=i, slot=start, prefix=view)
+            x, kv = layer(x, cos, sin, mask, cached)
+            return (x, kv), x if output_hidden_states else None
 
-
-def _run_layer(layer: DecoderLayer, x, cos, sin, mask, cached):
-    return layer(x, cos, sin, mask, cached)
-
-
-def _run_layer_remat(layer: DecoderLayer, x, cos, sin, mask, cached):
-    """The layer as a pure ``jax.checkpoint`` function of its state.
-
-    State changed inside the checkpoint could not be written back, so layers holding RNG state
-    (LoRA adapters with dropout) are refused.
-    """
-    graphdef, rng_state, state = nnx.split(layer, nnx.RngState, ...)
-    if nnx.to_flat_state(rng_state):
-        raise ValueError(
-            "remat does not support layers with RNG state (LoRA dropout > 0): set dropout=0 or remat=False"
+        kv = None if cache is None else (cache.keys, cache.values)
+        (x, kv), hidden = stacked.scan(
+            self.layers, body, (inputs_embeds, kv), (layer_ids, prefixes), remat=self.remat, unroll=not self.scan
         )
-    return jax.checkpoint(lambda s, *args: nnx.merge(graphdef, rng_state, s)(*args))(state, x, cos, sin, mask, cached)
+        x = self.norm(x)
+        if output_hidden_states:
+            # transformers reports the last layer's output after the final norm
+            hidden = (inputs_embeds, *(hidden[i] for i in range(hidden.shape[0] - 1)), x)
+        new_cache = None if cache is None else cache.replace(keys=kv[0], values=kv[1], index=start + t)
+        return x, hidden, new_cache

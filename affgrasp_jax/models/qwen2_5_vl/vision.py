@@ -10,10 +10,14 @@ the square of the whole sequence.
 
 from __future__ import annotations
 
+from typing import Callable
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 from flax import nnx, struct
+
+from affgrasp_jax.models import stacked
 
 from .config import VisionConfig
 from .layers import GatedMLP, RMSNorm, linear, masked_softmax
@@ -100,6 +104,10 @@ def segment_attention(q: jax.Array, k: jax.Array, v: jax.Array, segments: Segmen
     return out.reshape(-1, heads, dim)[segments.scatter]
 
 
+# a block's attention of packed (N, H, D) queries, keys and values within its segments
+Attend = Callable[[jax.Array, jax.Array, jax.Array], jax.Array]
+
+
 class VisionAttention(nnx.Module):
     def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs) -> None:
         self.num_heads = cfg.num_heads
@@ -107,14 +115,13 @@ class VisionAttention(nnx.Module):
         self.qkv = linear(cfg.hidden_size, 3 * cfg.hidden_size, axes=("vision_embed", "vision_heads"), **kw)
         self.proj = linear(cfg.hidden_size, cfg.hidden_size, axes=("vision_heads", "vision_embed"), **kw)
 
-    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, segments: Segments) -> jax.Array:
+    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, attend: Attend) -> jax.Array:
         n = x.shape[0]
         q, k, v = jnp.moveaxis(self.qkv(x).reshape(n, 3, self.num_heads, -1), 1, 0)
         # rotary in float32, as transformers' apply_rotary_pos_emb_vision
         q = apply_rotary(q.astype(jnp.float32), cos, sin).astype(x.dtype)
         k = apply_rotary(k.astype(jnp.float32), cos, sin).astype(x.dtype)
-        out = segment_attention(q, k, v, segments, x.dtype)
-        return self.proj(out.reshape(n, -1))
+        return self.proj(attend(q, k, v).reshape(n, -1))
 
 
 class VisionBlock(nnx.Module):
@@ -127,8 +134,8 @@ class VisionBlock(nnx.Module):
             cfg.hidden_size, cfg.intermediate_size, axes=("vision_embed", "vision_mlp"), bias=True, **kw
         )
 
-    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, segments: Segments) -> jax.Array:
-        x = x + self.attn(self.norm1(x), cos, sin, segments)
+    def __call__(self, x: jax.Array, cos: jax.Array, sin: jax.Array, attend: Attend) -> jax.Array:
+        x = x + self.attn(self.norm1(x), cos, sin, attend)
         return x + self.mlp(self.norm2(x))
 
 
@@ -162,11 +169,12 @@ class PatchEmbed(nnx.Module):
 class VisionTransformer(nnx.Module):
     """Maps packed ``pixel_values`` (N, C*T*P*P) to merged image tokens (N / merge^2, out_hidden_size)."""
 
-    def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs) -> None:
+    def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, scan: bool = True) -> None:
         self.cfg = cfg
+        self.scan = scan
         self.patch_embed = PatchEmbed(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
-        self.blocks = nnx.List(
-            [VisionBlock(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs) for _ in range(cfg.depth)]
+        self.blocks = stacked.stack(
+            lambda r: VisionBlock(cfg, dtype=dtype, param_dtype=param_dtype, rngs=r), cfg.depth, rngs
         )
         self.merger = PatchMerger(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.dtype = dtype
@@ -180,9 +188,20 @@ class VisionTransformer(nnx.Module):
             )
         x = self.patch_embed(pixel_values.astype(self.dtype))[layout.order]
         cos, sin = vision_cos_sin(layout.position_ids, self.cfg.head_dim, self.cfg.rope_theta)
-        full = set(self.cfg.fullatt_block_indexes)
-        for i, block in enumerate(self.blocks):
-            x = block(x, cos, sin, layout.frames if i in full else layout.windows)
+        full = np.isin(np.arange(self.cfg.depth), self.cfg.fullatt_block_indexes)
+
+        def body(block: VisionBlock, x: jax.Array, whole_frames: jax.Array) -> tuple[jax.Array, None]:
+            # the blocks differ only in their attention's segments: one scanned block, the kind as data
+            def attend(q: jax.Array, k: jax.Array, v: jax.Array) -> jax.Array:
+                return jax.lax.cond(
+                    whole_frames,
+                    lambda: segment_attention(q, k, v, layout.frames, x.dtype),
+                    lambda: segment_attention(q, k, v, layout.windows, x.dtype),
+                )
+
+            return block(x, cos, sin, attend), None
+
+        x, _ = stacked.scan(self.blocks, body, x, jnp.asarray(full), unroll=not self.scan)
         return self.merger(x)[layout.restore]
 
 

@@ -10,9 +10,9 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
-import numpy as np
 from flax import nnx
 
+from affgrasp_jax.models import stacked
 from affgrasp_jax.parallel.logical import declare
 
 from .config import HieraConfig
@@ -73,14 +73,17 @@ class MultiScaleAttention(nnx.Module):
 
 
 class MultiScaleBlock(nnx.Module):
-    """One Hiera block: (windowed) attention with a residual, then an MLP with a residual."""
+    """One Hiera block: (windowed) attention with a residual, then an MLP with a residual.
+
+    ``window_size`` is the stage's attention window; a global-attention block is called with
+    ``global_attention=True``.
+    """
 
     def __init__(
         self,
         cfg: HieraConfig,
         stage: int,
         index_in_stage: int,
-        block: int,
         *,
         dtype: Any,
         param_dtype: Any,
@@ -90,8 +93,7 @@ class MultiScaleBlock(nnx.Module):
         first_of_stage = stage > 0 and index_in_stage == 0
         self.dim = cfg.embed_dim_per_stage[stage - 1] if first_of_stage else cfg.embed_dim_per_stage[stage]
         self.dim_out = cfg.embed_dim_per_stage[stage]
-        window = cfg.window_size_per_stage[stage - 1] if first_of_stage else cfg.window_size_per_stage[stage]
-        self.window_size = 0 if block in cfg.global_attention_blocks else window
+        self.window_size = cfg.window_size_per_stage[stage - 1] if first_of_stage else cfg.window_size_per_stage[stage]
         self.query_stride = cfg.query_stride if first_of_stage and stage <= cfg.num_query_pool_stages else None
         self.layer_norm1 = layer_norm(self.dim, cfg.layer_norm_eps, **kw)
         self.attn = MultiScaleAttention(
@@ -102,14 +104,14 @@ class MultiScaleBlock(nnx.Module):
         if self.dim != self.dim_out:
             self.proj = linear(self.dim, self.dim_out, axes=("sam_embed", "sam_mlp"), **kw)
 
-    def __call__(self, x: jax.Array) -> jax.Array:
+    def __call__(self, x: jax.Array, global_attention: bool = False) -> jax.Array:
         residual = x
         x = self.layer_norm1(x)
         if self.dim != self.dim_out:
             residual = self.proj(x)
             if self.query_stride:
                 residual = max_pool(residual, self.query_stride)
-        window = self.window_size
+        window = 0 if global_attention else self.window_size
         if window:
             size = x.shape[1:3]
             x, padded = window_partition(x, window)
@@ -156,13 +158,24 @@ class HieraBackbone(nnx.Module):
         self.pos_embed = declare(nnx.Param(jnp.zeros((1, cfg.hidden_size, bh, bw), param_dtype)), *grid)
         self.pos_embed_window = declare(nnx.Param(jnp.zeros((1, cfg.hidden_size, window, window), param_dtype)), *grid)
         self.dtype = dtype
-        self.stage_ends = tuple(int(e) for e in np.cumsum(cfg.blocks_per_stage) - 1)
-        blocks, block = [], 0
+        # a stage's blocks share their shapes but for its first (which pools and widens): each
+        # run of equal blocks is one stacked module, its global-attention blocks marked as data
+        runs, run_global, run_ends_stage = [], [], []
+        block = 0
         for stage, count in enumerate(cfg.blocks_per_stage):
-            for index in range(count):
-                blocks.append(MultiScaleBlock(cfg, stage, index, block, **kw))
-                block += 1
-        self.blocks = nnx.List(blocks)
+            for start, length in ((0, 1), (1, count - 1)) if stage > 0 else ((0, count),):
+                if length <= 0:
+                    continue
+
+                def make(r: nnx.Rngs, stage: int = stage, start: int = start) -> MultiScaleBlock:
+                    return MultiScaleBlock(cfg, stage, start, **(kw | {"rngs": r}))
+
+                runs.append(stacked.stack(make, length, rngs, first=block))
+                run_global.append(tuple(b in cfg.global_attention_blocks for b in range(block, block + length)))
+                run_ends_stage.append(start + length == count)
+                block += length
+        self.blocks = nnx.List(runs)
+        self.run_global, self.run_ends_stage = tuple(run_global), tuple(run_ends_stage)
 
     def position_embedding(self, h: int, w: int) -> jax.Array:
         """Background embedding resized bicubically to ``(h, w)`` plus the tiled window embedding."""
@@ -179,8 +192,26 @@ class HieraBackbone(nnx.Module):
         x = self.patch_embed(pixel_values)
         x = x + self.position_embedding(x.shape[1], x.shape[2])[None]
         stages = []
-        for i, block in enumerate(self.blocks):
-            x = block(x)
-            if i in self.stage_ends:
+        for run, kinds, ends_stage in zip(self.blocks, self.run_global, self.run_ends_stage):
+            if len(kinds) == 1:  # one block, which may pool and widen the map: the map is data, not carry
+                _, x = stacked.scan(run, lambda b, _, x, g=kinds[0]: (None, b(x, global_attention=g)), None, x[None])
+                x = x[0]
+            else:
+                x, _ = stacked.scan(run, _block_body(kinds), x, jnp.asarray(kinds))
+            if ends_stage:
                 stages.append(x)
         return stages
+
+
+def _block_body(kinds: tuple[bool, ...]) -> Any:
+    """The scanned body of a run of equal blocks whose global-attention ones are ``kinds``: a
+    switch between the two attentions only where the run holds both."""
+    if len(set(kinds)) == 1:
+        return lambda block, x, _: (block(x, global_attention=kinds[0]), None)
+
+    def body(block: MultiScaleBlock, x: jax.Array, is_global: jax.Array) -> tuple[jax.Array, None]:
+        return nnx.cond(
+            is_global, lambda b, x: b(x, global_attention=True), lambda b, x: b(x, global_attention=False), block, x
+        ), None
+
+    return body

@@ -38,9 +38,7 @@ SCRIPT = textwrap.dedent(
     out = sharded.generate(place(state, mesh), ids, mask, pixels, grids, keys=keys)
     assert len(out.completion_ids.sharding.device_set) == 8, out.completion_ids.sharding
     buffer = next(iter(sharded._buffers.values()))
-    assert all(
-        k.sharding.spec == jax.sharding.PartitionSpec(("data", "fsdp"), "tensor") for k in buffer.keys
-    ), buffer.keys[0].sharding
+    assert buffer.keys.sharding.spec == jax.sharding.PartitionSpec(None, ("data", "fsdp"), "tensor"), buffer.keys
     np.testing.assert_array_equal(np.asarray(out.completion_ids), np.asarray(ref.completion_ids))
     np.testing.assert_array_equal(np.asarray(out.completion_mask), np.asarray(ref.completion_mask))
     diff = float(np.abs(np.asarray(out.logprobs) - np.asarray(ref.logprobs)).max())
@@ -72,8 +70,8 @@ SCRIPT = textwrap.dedent(
     roll_mesh = make_mesh(data=2, fsdp=1, tensor=4)
     layout = RolloutLayout(pgraph, cfg, trainable, frozen, roll_mesh)
     merged = layout(trainable, frozen)
-    q = merged["model"]["layers"][0]["self_attn"]["q_proj"]["kernel"].get_value()
-    assert q.sharding.mesh.shape == roll_mesh.shape and q.sharding.spec == P(None, "tensor"), q.sharding
+    q = merged["model"]["layers"]["self_attn"]["q_proj"]["kernel"].get_value()  # (layers, in, out)
+    assert q.sharding.mesh.shape == roll_mesh.shape and q.sharding.spec == P(None, None, "tensor"), q.sharding
     assert "lora_a" not in str(jax.tree_util.tree_structure(merged))
     engine = RolloutEngine(layout.graphdef, cfg, greedy, roll_mesh, rules=ROLLOUT)
     out = engine.generate((merged,), ids, mask, pixels, grids)

@@ -55,13 +55,13 @@ SCRIPT = textwrap.dedent(
     g2, s2 = nnx.split(loaded)
     q = nnx.to_flat_state(s2)
     kernel = [v for p, v in q if p[-2:] == ("q_proj", "kernel")][0].get_value()
-    assert kernel.sharding.spec == jax.sharding.PartitionSpec("fsdp", "tensor"), kernel.sharding
+    assert kernel.sharding.spec == jax.sharding.PartitionSpec(None, "fsdp", "tensor"), kernel.sharding
     d2 = float(np.abs(np.asarray(run(s2, x)) - single).max())
 
     # the rollout layout: the same loader, no weight split over fsdp
     rolled = Qwen2_5_VLForConditionalGeneration.from_pretrained(folder, mesh=mesh, rules=ROLLOUT)
-    kernel = rolled.model.layers[0].self_attn.q_proj.kernel.get_value()
-    assert kernel.sharding.spec == jax.sharding.PartitionSpec(None, "tensor"), kernel.sharding
+    kernel = rolled.model.layers.self_attn.q_proj.kernel.get_value()  # stacked: (layers, in, out)
+    assert kernel.sharding.spec == jax.sharding.PartitionSpec(None, None, "tensor"), kernel.sharding
 
     # SAM 2 loads onto the same mesh through the same loader and its own logical axes
     from affgrasp_jax.models.sam2 import Sam2Config, Sam2Model
@@ -69,8 +69,8 @@ SCRIPT = textwrap.dedent(
     sam_folder = sam.save_pretrained(tempfile.mkdtemp())
     P = jax.sharding.PartitionSpec
     placed = Sam2Model.from_pretrained(sam_folder, mesh=mesh)
-    qkv = placed.vision_encoder.backbone.blocks[0].attn.qkv.kernel.get_value()
-    assert qkv.sharding.spec == P(None, ("fsdp", "tensor")) and len(qkv.sharding.device_set) == 8, qkv.sharding
+    qkv = placed.vision_encoder.backbone.blocks[0].attn.qkv.kernel.get_value()  # a run of one block, stacked
+    assert qkv.sharding.spec == P(None, None, ("fsdp", "tensor")) and len(qkv.sharding.device_set) == 8, qkv.sharding
     px = jnp.asarray(np.random.RandomState(1).randn(2, 3, 128, 128).astype(np.float32))
     boxes = jnp.asarray([[[10.0, 12.0, 90.0, 100.0]], [[30.0, 5.0, 120.0, 60.0]]])
     def masks(m):

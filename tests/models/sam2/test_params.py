@@ -14,6 +14,7 @@ from flax import nnx
 from safetensors.numpy import load_file, save_file
 
 from affgrasp_jax.config import ConfigError, preset
+from affgrasp_jax.models.hf_checkpoint import checkpoint_names
 from affgrasp_jax.models.sam2 import Sam2Config, Sam2Model
 from affgrasp_jax.models.sam2.config import HieraConfig, read_hf_config
 from affgrasp_jax.models.sam2.params import Sam2NameMap
@@ -75,8 +76,8 @@ def test_presets_have_the_transformers_tensor_shapes(name):
     names = Sam2NameMap(cfg)
     got = {}
     for path, var in nnx.to_flat_state(nnx.state(abstract)):
-        name, layout = names.tensor("/".join(map(str, path)), var.get_value().shape)
-        got[name] = layout.checkpoint_shape(var.get_value().shape)
+        for name, layout, layer in checkpoint_names(names, path, var):  # a stacked run of blocks: one per block
+            got[name] = layout.checkpoint_shape(var.get_value().shape[0 if layer is None else 1 :])
     assert got == want
 
 
