@@ -564,17 +564,23 @@ def test_bytes_accessed_equal_xla_on_a_loop_free_program_and_count_every_layer_o
 
 
 def test_bytes_accessed_read_slices_and_in_place_updates_as_their_parts():
-    """A fusion that slices one layer out of a stacked operand reads the layer; a buffer updated in place counts
-    the update; an asynchronous copy counts its operand read and its result written; a loop body its trips."""
+    """A fusion that slices one layer out of a stacked operand (here in a nested fusion) reads the layer; a buffer
+    updated in place counts the update; an asynchronous copy counts its operand read and its result written; a
+    loop body its trips."""
     from affgrasp_jax.plan.hlo import bytes_accessed
 
     text = "\n".join(
         [
-            "%fused_slice (p0: f32[8,64,64], p1: s32[]) -> f32[64,64] {",
+            "%inner_slice (p0: f32[8,64,64], p1: s32[]) -> f32[1,64,64] {",
             "  %param_0 = f32[8,64,64]{2,1,0} parameter(0)",
             "  %param_1 = s32[]{:T(128)} parameter(1)",
             "  %zero = s32[] constant(0)",
-            "  %ds = f32[1,64,64]{2,1,0} dynamic-slice(%param_0, %param_1, %zero, %zero), sizes={1,64,64}",
+            "  ROOT %ds = f32[1,64,64]{2,1,0} dynamic-slice(%param_0, %param_1, %zero, %zero), sizes={1,64,64}",
+            "}",
+            "%fused_slice (p0: f32[8,64,64], p1: s32[]) -> f32[64,64] {",
+            "  %param_0 = f32[8,64,64]{2,1,0} parameter(0)",
+            "  %param_1 = s32[]{:T(128)} parameter(1)",
+            "  %ds = f32[1,64,64]{2,1,0} fusion(%param_0, %param_1), kind=kLoop, calls=%inner_slice",
             "  ROOT %r = f32[64,64]{1,0} bitcast(%ds)",
             "}",
             "%fused_update (p0: f32[8,64,64], p1: f32[1,64,64], p2: s32[]) -> f32[8,64,64] {",

@@ -53,28 +53,28 @@ class MeshConfig:
     tensor: int = number(1, ge=-1)
 
 
-def build_mesh(cfg: MeshConfig, batch_size: int, devices: Sequence[Any] | None = None) -> Mesh:
-    """The mesh of ``cfg`` over ``devices`` (default: this process's); ``ConfigError`` when it cannot hold
-    ``batch_size``."""
+def build_mesh(cfg: MeshConfig, batch_size: int, devices: Sequence[Any] | None = None, field: str = "mesh") -> Mesh:
+    """The mesh of ``cfg`` over ``devices`` (default: this process's); ``ConfigError``, naming the config
+    ``field``, when it cannot be built or cannot hold ``batch_size``."""
     sizes = (cfg.data, cfg.fsdp, cfg.tensor)
     devices = list(jax.devices() if devices is None else devices)
     if -1 not in sizes:
         wanted = int(np.prod(sizes)) if min(sizes) > 0 else 0
         if wanted > len(devices):
             raise ConfigError(
-                f"mesh data={cfg.data} fsdp={cfg.fsdp} tensor={cfg.tensor} needs {wanted} devices, "
+                f"{field} data={cfg.data} fsdp={cfg.fsdp} tensor={cfg.tensor} needs {wanted} devices, "
                 f"this process has {len(devices)}"
             )
         devices = devices[:wanted] if wanted else devices
     try:
         mesh = make_mesh(*sizes, devices=devices)
     except ValueError as err:
-        raise ConfigError(f"mesh: {err}") from err
+        raise ConfigError(f"{field}: {err}") from err
     parallel = data_parallel_size(mesh)
     if batch_size % parallel:
         raise ConfigError(
             f"batch_size {batch_size} is not divisible by the data-parallel size "
-            f"{parallel} (mesh data={mesh.shape['data']} x fsdp={mesh.shape['fsdp']})"
+            f"{parallel} ({field} data={mesh.shape['data']} x fsdp={mesh.shape['fsdp']})"
         )
     return mesh
 

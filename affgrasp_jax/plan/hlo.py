@@ -328,31 +328,38 @@ _FREE = frozenset(
 _SLICES = frozenset({"dynamic-slice", "slice"})
 
 
-def _fusion_bytes(fused: _Computation, operands: list[float]) -> float:
-    """Bytes a fusion of ``fused`` with operands of ``operands`` bytes reads and writes (module docstring)."""
-    sizes = {name: size for name, _, size, _, _ in fused.instructions}
-    ops = {name: (op, args) for name, op, _, args, _ in fused.instructions}
-    uses: dict[str, list[tuple[str, int, float]]] = {}
-    for _, op, size, args, _ in fused.instructions:
-        for position, arg in enumerate(args):
-            uses.setdefault(arg, []).append((op, position, size))
+def _read_bytes(fused: _Computation, index: int, full: float, computations: dict[str, _Computation]) -> float:
+    """Bytes the fused computation ``fused`` reads of its operand ``index`` (``full`` bytes): the slices
+    it takes of it (through nested fusions too), nothing of a buffer it updates in place, else all."""
+    name = fused.parameters.get(index, "")
+    uses = [(op, args.index(name), size, callee) for _, op, size, args, callee in fused.instructions if name in args]
     total = 0.0
-    for index, full in enumerate(operands):
-        used = uses.get(fused.parameters.get(index, ""), [])
-        if used and all(op in _SLICES and position == 0 for op, position, _ in used):
-            total += sum(size for _, _, size in used)  # only the slices are read
-        elif not (used and all(op == "dynamic-update-slice" and position == 0 for op, position, _ in used)):
-            total += full  # (a buffer updated in place is not read)
+    for op, position, size, callee in uses:
+        if op in _SLICES and position == 0:
+            total += size
+        elif op == "fusion" and callee in computations:
+            total += _read_bytes(computations[callee], position, full, computations)
+        elif not (op == "dynamic-update-slice" and position == 0):
+            return full
+    return min(total, full) if uses else full
+
+
+def _written_bytes(fused: _Computation, computations: dict[str, _Computation]) -> float:
+    """Bytes the fused computation ``fused`` writes: its result, or the update of a buffer updated in place."""
+    sizes = {name: size for name, _, size, _, _ in fused.instructions}
+    ops = {name: (op, args, callee) for name, op, _, args, callee in fused.instructions}
 
     def written(name: str) -> float:
-        op, args = ops.get(name, ("", []))
+        op, args, callee = ops.get(name, ("", [], ""))
         if op == "tuple":
             return sum(written(arg) for arg in args)
         if op == "dynamic-update-slice" and len(args) > 1:
             return sizes.get(args[1], 0.0)
+        if op == "fusion" and callee in computations:
+            return _written_bytes(computations[callee], computations)
         return sizes.get(name, 0.0)
 
-    return total + written(fused.root_instruction)
+    return written(fused.root_instruction)
 
 
 def _own_bytes(computation: _Computation, computations: dict[str, _Computation]) -> float:
@@ -371,7 +378,9 @@ def _own_bytes(computation: _Computation, computations: dict[str, _Computation])
         elif op == "dynamic-update-slice":
             total += 2 * sizes.get(args[1], 0.0) if len(args) > 1 else 0.0
         elif op == "fusion" and fused in computations:
-            total += _fusion_bytes(computations[fused], [sizes.get(arg, 0.0) for arg in args])
+            called = computations[fused]
+            total += _written_bytes(called, computations)
+            total += sum(_read_bytes(called, i, sizes.get(arg, 0.0), computations) for i, arg in enumerate(args))
         else:
             total += size + sum(sizes.get(arg, 0.0) for arg in args)
     return total

@@ -31,7 +31,7 @@ from affgrasp_jax.parallel.mesh import MeshConfig, build_mesh
 
 def rollout_mesh(layout: MeshConfig, rows: int, training: Mesh) -> Mesh:
     """The mesh of ``layout`` over the ``training`` mesh's devices, holding the rollout's ``rows``."""
-    return build_mesh(layout, rows, list(training.devices.flat))
+    return build_mesh(layout, rows, list(training.devices.flat), field="rollout_mesh")
 
 
 def merged_weights(graphdef: nnx.GraphDef, trainable: nnx.State, frozen: nnx.State, dtype: Any) -> nnx.State:

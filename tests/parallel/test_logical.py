@@ -143,6 +143,14 @@ def test_impossible_meshes_are_config_errors(cfg, message):
         build_mesh(cfg, batch_size=4)
 
 
+def test_a_rollout_mesh_error_names_its_field():
+    from affgrasp_jax.train.rollout_layout import rollout_mesh
+
+    training = build_mesh(MeshConfig(data=1), batch_size=2)
+    with pytest.raises(ConfigError, match=r"^rollout_mesh data=2 fsdp=1 tensor=4 needs 8 devices"):
+        rollout_mesh(MeshConfig(data=2, tensor=4), 8, training)
+
+
 def test_placement_keeps_values_and_splits_the_batch_axis():
     mesh = build_mesh(MeshConfig(data=1), batch_size=2)
     model = _qwen_with_adapters()
