@@ -22,7 +22,9 @@ the video processor is skipped (every video processor needs torchvision), and ge
 to exactly 128 tokens with ``min_new_tokens``. Gradient checkpointing, on by default in
 ``GRPOConfig``, is switched off: ours keeps the activations too.
 
-``--dtypes float32`` (or ``bfloat16``) runs one dtype, to fit a slower machine's time budget.
+``--dtypes float32`` (or ``bfloat16``) runs one dtype, to fit a slower machine's time budget;
+``--ours-only`` times ours alone (with the first iteration's compile seconds), ``--unrolled`` with
+the stacked layers' loop unrolled (``scan_layers=false``).
 """
 
 from __future__ import annotations
@@ -175,9 +177,12 @@ class OurTrainer:
     opt_state: Any
 
 
-def our_trainer(folder: Path, dtype: str, steps: int, prompt_bucket: int, pad_id: int) -> OurTrainer:
+def our_trainer(
+    folder: Path, dtype: str, steps: int, prompt_bucket: int, pad_id: int, scan_layers: bool = True
+) -> OurTrainer:
     """The checkpoint in ``dtype`` with rank-16 adapters on every decoder projection, the GRPO optimizer and step."""
-    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(folder, dtype=dtype)
+    config = dataclasses.replace(bench_config(), scan_layers=scan_layers)
+    model = Qwen2_5_VLForConditionalGeneration.from_pretrained(folder, dtype=dtype, config=config)
     apply_lora(model, LoraConfig(rank=LORA_RANK, alpha=LORA_ALPHA, target=TEXT_LORA_TARGET), rngs=nnx.Rngs(0))
     graphdef, trainable, frozen = split_trainable(model)
     tx, _ = make_optimizer(preset(OptimConfig, "grpo"), steps)
@@ -233,10 +238,12 @@ def our_iteration(ours: OurTrainer, work: Workload, tokenizer: Any, key: jax.Arr
     return {"rollout": rolled - start, "rewards": scored - rolled, "update": end - scored, "total": end - start}
 
 
-def time_ours(folder: Path, dtype: str, work: Workload, tokenizer: Any) -> list[dict[str, float]]:
+def time_ours(
+    folder: Path, dtype: str, work: Workload, tokenizer: Any, scan_layers: bool = True
+) -> list[dict[str, float]]:
     """The iterations' splits, the first (compiling) one first."""
     bucket = -(-work.input_ids.shape[1] // 32) * 32  # the prompts' one bucket: their length rounded up to 32
-    ours = our_trainer(folder, dtype, WARMUP + REPEATS, bucket, tokenizer.pad_token_id)
+    ours = our_trainer(folder, dtype, WARMUP + REPEATS, bucket, tokenizer.pad_token_id, scan_layers)
     runs = [our_iteration(ours, work, tokenizer, jax.random.key(i)) for i in range(WARMUP + REPEATS)]
     print(f"ours {dtype}: first iteration (with compilation) {runs[0]['total']:.1f} s", file=sys.stderr)
     return runs
@@ -340,6 +347,7 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--dtypes", default="float32,bfloat16", help="comma-separated: float32, bfloat16")
     parser.add_argument("--ours-only", action="store_true", help="time ours alone (no ratio): compile seconds")
+    parser.add_argument("--unrolled", action="store_true", help="our layers unrolled (scan_layers=false)")
     args = parser.parse_args()
     dtypes = args.dtypes.split(",")
     cfg = bench_config()
@@ -347,7 +355,7 @@ def main() -> None:
     reference = transformers.Qwen2_5_VLForConditionalGeneration(
         transformers.Qwen2_5_VLConfig(**to_hf_config(cfg))
     ).eval()
-    figures: dict[str, Any] = {"bench": "grpo"}
+    figures: dict[str, Any] = {"bench": "grpo", "scan_layers": not args.unrolled}
     with tempfile.TemporaryDirectory() as tmp:
         folder = Path(tmp) / "model"
         reference.save_pretrained(folder)
@@ -369,7 +377,7 @@ def main() -> None:
         )
         for dtype in dtypes:
             name, torch_dtype = DTYPES[dtype]
-            runs = time_ours(folder, dtype, work, tokenizer)
+            runs = time_ours(folder, dtype, work, tokenizer, scan_layers=not args.unrolled)
             ours = median_split(runs[WARMUP:])
             # the first iteration's extra seconds: tracing and compiling each part's programs
             figures[f"compile_s_{name}"] = {k: round(runs[0][k] - ours[k], 2) for k in ("rollout", "update")}
