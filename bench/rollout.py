@@ -102,8 +102,9 @@ def matmul_loop_step(state: nnx.State, cfg: Qwen2_5_VLConfig, rows: int, dtype: 
         ("mlp", "up_proj"),
         ("mlp", "down_proj"),
     )
+    # the decoder's kernels are stacked (layers, in, out): one layer's is a row of each
     layers = [
-        {proj: flat[("model", "layers", i, part, proj, "kernel")] for part, proj in names}
+        {proj: flat[("model", "layers", part, proj, "kernel")][i] for part, proj in names}
         for i in range(cfg.text.num_hidden_layers)
     ]
     head = flat[("lm_head", "weight")] if not cfg.tie_word_embeddings else flat[("model", "embed_tokens", "weight")]

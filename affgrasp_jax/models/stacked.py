@@ -10,7 +10,10 @@ metadata ``layer_depth`` (how many path parts follow the stack) gives back the p
 module names and LoRA targets keep their per-layer spelling.
 
 ``scan(..., unroll=True)`` emits the same computation with the loop unrolled (one layer body per
-layer, each reading its static slice), for comparing the two and for backends where a loop costs.
+layer, each reading its layer's arrays), for comparing the two and for backends where a loop costs.
+A program that runs unrolled layers inside a loop of its own (the rollout's decode) can ``unstack``
+their state once before that loop: each layer then reads an array of its own, where XLA:CPU would
+copy a row out of every stacked array at every trip (accelerators read the row in place).
 """
 
 from __future__ import annotations
@@ -18,6 +21,7 @@ from __future__ import annotations
 from typing import Any, Callable, Sequence
 
 import jax
+import jax.numpy as jnp
 from flax import nnx
 
 LAYERS_AXIS = "layers"
@@ -58,6 +62,53 @@ def layer_paths(path: Sequence[Any], var: nnx.Variable) -> list[tuple[Any, ...]]
     return [(*path[: at - 1], first + i, *path[at:]) for i in layers]
 
 
+@jax.tree_util.register_pytree_node_class
+class Unstacked:
+    """A stacked variable's value as its layers' arrays, one each (``unstack``)."""
+
+    def __init__(self, layers: Sequence[Any]) -> None:
+        self.layers = tuple(layers)
+
+    @classmethod
+    def rows(cls, stacked: jax.Array) -> "Unstacked":
+        """The rows of ``stacked`` (one layer's array each)."""
+        return cls([stacked[i] for i in range(stacked.shape[0])])
+
+    def __getitem__(self, index: int) -> Any:
+        return self.layers[index]
+
+    def __len__(self) -> int:
+        return len(self.layers)
+
+    def replace_layer(self, index: int, value: Any) -> "Unstacked":
+        """These layers with layer ``index``'s array replaced by ``value``."""
+        return Unstacked([value if i == index else layer for i, layer in enumerate(self.layers)])
+
+    def tree_flatten(self) -> tuple[tuple[Any, ...], None]:
+        return self.layers, None
+
+    @classmethod
+    def tree_unflatten(cls, _: None, layers: Sequence[Any]) -> "Unstacked":
+        return cls(layers)
+
+
+def unstack(state: Any) -> Any:
+    """``state`` (of a model, or a tuple of states) with the value of every stacked variable split into
+    its layers' arrays (``Unstacked``), which ``scan(..., unroll=True)`` reads; other variables as they are."""
+
+    def split(var: Any) -> Any:
+        if not isinstance(var, nnx.Variable) or var.get_metadata().get("layer_depth") is None:
+            return var
+        return var.replace(Unstacked.rows(var.get_value()))
+
+    return jax.tree.map(split, state, is_leaf=lambda x: isinstance(x, nnx.Variable))
+
+
+def _layer(tree: Any, index: int) -> Any:
+    """Layer ``index`` of stacked arrays and of ``unstack``'s values."""
+    return jax.tree.map(lambda value: value[index], tree, is_leaf=lambda x: isinstance(x, Unstacked))
+
+
 def scan(
     layers: nnx.Module,
     body: Callable[[nnx.Module, Any, Any], tuple[Any, Any]],
@@ -89,9 +140,17 @@ def scan(
 
     if remat:
         step = jax.checkpoint(step, prevent_cse=False)
-    (carry, rng_state), ys = jax.lax.scan(step, (carry, rng_state), (state, xs), unroll=bool(unroll))
+    if not unroll:
+        (carry, rng_state), ys = jax.lax.scan(step, (carry, rng_state), (state, xs))
+    else:
+        first = jax.tree.leaves(state, is_leaf=lambda x: isinstance(x, Unstacked))[0]
+        outer, outputs = (carry, rng_state), []
+        for i in range(len(first)):
+            outer, y = step(outer, (_layer(state, i), _layer(xs, i)))
+            outputs.append(y)
+        (carry, rng_state), ys = outer, jax.tree.map(lambda *rows: jnp.stack(rows), *outputs)
     nnx.update(layers, rng_state)
     return carry, ys
 
 
-__all__ = ["LAYERS_AXIS", "stack", "layer_paths", "scan"]
+__all__ = ["LAYERS_AXIS", "Unstacked", "stack", "layer_paths", "unstack", "scan"]

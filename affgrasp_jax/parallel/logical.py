@@ -26,8 +26,11 @@ its moments.
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
+import functools
 from types import MappingProxyType
-from typing import Any, Mapping, Sequence
+from typing import Any, Iterator, Mapping, Sequence
 
 import jax
 import numpy as np
@@ -99,6 +102,62 @@ ROLLOUT: LogicalRules = MappingProxyType(
     {name: tuple(a for a in _axes(axes) if a != "fsdp") for name, axes in TRAINING.items() if axes != "fsdp"}
     | {"batch": ("data", "fsdp")}
 )
+
+
+# Activations inside a step: rows over data x fsdp (they take fsdp before any other name does),
+# heads, MLP columns and the vocabulary over tensor, the model width whole. The weights' rule of
+# a largest dimension over fsdp is not theirs: an activation split along its width would make
+# every matmul's result a partial sum to all-reduce.
+ACTIVATIONS: LogicalRules = MappingProxyType(
+    {"batch": ("data", "fsdp")}
+    | {name: "tensor" for name in ("vocab", "heads", "kv_heads", "mlp", "vision_heads", "vision_mlp")}
+)
+
+_ACTIVATION_MESH: contextvars.ContextVar[Mesh | None] = contextvars.ContextVar("activation_mesh", default=None)
+
+
+@contextlib.contextmanager
+def activations_on(mesh: Mesh | None) -> Iterator[None]:
+    """While a step is traced for ``mesh``: ``pin`` constrains the model's activations to it
+    (``None``: no constraints, as on one device)."""
+    token = _ACTIVATION_MESH.set(mesh)
+    try:
+        yield
+    finally:
+        _ACTIVATION_MESH.reset(token)
+
+
+def pin(x: jax.Array, *names: str | None) -> jax.Array:
+    """``x`` constrained to the sharding of an activation with logical axes ``names`` (``ACTIVATIONS``)
+    on the mesh of the enclosing ``activations_on``; ``x`` itself outside one, and where a dimension
+    is not divisible by its mesh axes.
+
+    Inside a loop over stacked layers the partitioner sees one layer body and propagates less
+    across it than across unrolled layers; pinning the body's activations keeps each chip's
+    rows its own (MaxText constrains its layers' activations by logical axes alike).
+    """
+    mesh = _ACTIVATION_MESH.get()
+    if mesh is None:
+        return x
+    spec = logical_spec(names, x.shape, mesh, ACTIVATIONS)
+    for name, axes in zip(names, spec):
+        wanted = _axes(ACTIVATIONS.get(name) if name else None)
+        if axes is None and int(np.prod([mesh.shape[a] for a in wanted])) > 1:
+            # a dimension too small for its mesh axes (2 prompts on 16 chips): forcing it whole
+            # would make every chip compute all of it, so the partitioner keeps its own choice
+            return x
+    return jax.lax.with_sharding_constraint(x, NamedSharding(mesh, spec))
+
+
+def traced_on(mesh: Mesh | None, fn: Any) -> Any:
+    """``fn`` traced inside ``activations_on(mesh)``: wrap a step's function before ``jax.jit``."""
+
+    @functools.wraps(fn)  # the program keeps the step's name
+    def traced(*args: Any, **kwargs: Any) -> Any:
+        with activations_on(mesh):
+            return fn(*args, **kwargs)
+
+    return traced
 
 
 def path_name(path: Sequence[Any]) -> str:

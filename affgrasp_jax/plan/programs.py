@@ -256,7 +256,7 @@ def update_program(cfg: GrpoTrainConfig, mesh: Mesh, policy: Policy, text_tokens
     """The GRPO update step (``make_update_step``), compiled for ``mesh`` on the batch ``update_batch`` shapes."""
     batch = update_batch(cfg, policy.model_config, text_tokens)
     batch = abstract(batch, update_batch_shardings(batch, mesh))
-    step = make_update_step(policy.graphdef, policy.tx, cfg.update)
+    step = make_update_step(policy.graphdef, policy.tx, cfg.update, mesh)
     return _timed_compile(
         "update",
         step.lower(policy.trainable, policy.opt_state, policy.frozen, batch, policy.reference),

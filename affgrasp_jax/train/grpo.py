@@ -213,7 +213,7 @@ class GrpoTrainer(policy.PolicyTrainer):
             mesh = rollout_mesh(cfg.rollout_mesh, cfg.prompts_per_step * self.group, self.mesh)
             self.layout = RolloutLayout(self.graphdef, self.model_config, self._trainable, self.frozen, mesh)
             self.engine = RolloutEngine(self.layout.graphdef, self.model_config, self.sampler, mesh, rules=ROLLOUT)
-        self.update = make_update_step(self.graphdef, self.tx, cfg.update)
+        self.update = make_update_step(self.graphdef, self.tx, cfg.update, self.mesh)
         # the KL reference's frozen copy where base weights train (None: the adapters switched off)
         self.reference = reference_weights(self._trainable) if cfg.update.beta else None
         self.vision_trains = vision_trains(self._trainable)

@@ -44,6 +44,7 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
+from jax.sharding import Mesh
 
 from affgrasp_jax.config import ConfigError
 from affgrasp_jax.models import lora
@@ -55,6 +56,7 @@ from affgrasp_jax.models.qwen2_5_vl import (
     prepare_inputs,
 )
 from affgrasp_jax.models.qwen2_5_vl.rollout import Rollout
+from affgrasp_jax.parallel import logical
 from affgrasp_jax.rl.grpo import Aggregation, RatioLevel, grpo_loss
 from affgrasp_jax.train.optim import guarded_update
 
@@ -358,7 +360,9 @@ def reference_weights(trainable: nnx.State) -> nnx.State | None:
     return lora.without_adapters(trainable) if trains_base_weights(trainable) else None
 
 
-def make_update_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, cfg: GrpoStepConfig) -> UpdateStep:
+def make_update_step(
+    graphdef: nnx.GraphDef, tx: optax.GradientTransformation, cfg: GrpoStepConfig, mesh: Mesh | None = None
+) -> UpdateStep:
     """The jitted ``step(trainable, opt_state, frozen, batch, reference=None) -> (trainable, opt_state, metrics)``.
 
     ``graphdef``, ``trainable`` and ``frozen`` are ``lora.split_trainable``'s; ``batch`` is
@@ -367,6 +371,8 @@ def make_update_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, c
     weights train). ``trainable`` and ``opt_state`` are donated: use the returned ones. Metrics:
     ``loss``, ``clip_fraction``, ``ratio_mean``, ``entropy``, ``kl`` (when ``cfg.beta`` > 0),
     ``grad_norm`` and ``skipped`` (1.0 when a non-finite loss or gradient left the state unchanged).
+    ``mesh``: the mesh the arrays are placed on, whose activation shardings the model pins
+    (``parallel.logical.pin``).
     """
 
     def step(
@@ -438,4 +444,4 @@ def make_update_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, c
         trainable, opt_state, guard = guarded_update(tx, trainable, opt_state, grads, loss)
         return trainable, opt_state, {"loss": loss, **metrics, **guard}
 
-    return jax.jit(step, donate_argnums=(0, 1))
+    return jax.jit(logical.traced_on(mesh, step), donate_argnums=(0, 1))

@@ -203,7 +203,7 @@ class SftTrainer(policy.PolicyTrainer):
         resolved = dataclasses.replace(cfg, steps=steps)
         check_config(resolved)
         super().__init__(resolved, cfg.batch_size, cfg.prompt_buckets, mesh)
-        self.step = make_sft_step(self.graphdef, self.tx)
+        self.step = make_sft_step(self.graphdef, self.tx, self.mesh)
         self.long_targets = 0  # targets left out for exceeding max_target_tokens, over the trainer's life
 
     def batch(self, prompts: ChatBatch, targets: list[str]) -> dict[str, Any]:

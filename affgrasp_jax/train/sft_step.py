@@ -26,12 +26,14 @@ import jax.numpy as jnp
 import numpy as np
 import optax
 from flax import nnx
+from jax.sharding import Mesh
 
 from affgrasp_jax.data.cot.facts import colour_before
 from affgrasp_jax.data.sample import AffordanceSample
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLConfig
 from affgrasp_jax.models.qwen2_5_vl.processing import chat_stop_tokens
 from affgrasp_jax.padding import pow2_bucket
+from affgrasp_jax.parallel import logical
 from affgrasp_jax.train.chat_batches import ChatBatch
 from affgrasp_jax.train.grpo_step import completion_logprobs, micro_batch_weights, teacher_forced_inputs
 from affgrasp_jax.train.optim import guarded_update
@@ -155,7 +157,7 @@ def sft_loss(
     return loss, {"token_accuracy": accuracy}
 
 
-def make_sft_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation) -> SftStep:
+def make_sft_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation, mesh: Mesh | None = None) -> SftStep:
     """The jitted ``step(trainable, opt_state, frozen, batch) -> (trainable, opt_state, metrics)``.
 
     ``graphdef``, ``trainable`` and ``frozen`` are ``lora.split_trainable``'s (an SFT from random
@@ -164,7 +166,8 @@ def make_sft_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation) -> S
     target tokens, so the loss is the whole batch's token mean whatever the split. ``trainable``
     and ``opt_state`` are donated: use the returned ones. Metrics: ``loss``, ``token_accuracy``
     (``sft_loss``), ``tokens`` (target tokens in the batch), ``grad_norm`` and ``skipped`` (1.0
-    when a non-finite loss or gradient left the state unchanged).
+    when a non-finite loss or gradient left the state unchanged). ``mesh``: the mesh the arrays are
+    placed on, whose activation shardings the model pins (``parallel.logical.pin``).
     """
 
     def step(
@@ -185,4 +188,4 @@ def make_sft_step(graphdef: nnx.GraphDef, tx: optax.GradientTransformation) -> S
         trainable, opt_state, guard = guarded_update(tx, trainable, opt_state, grads, loss)
         return trainable, opt_state, {"loss": loss, **metrics, "tokens": batch["completion_mask"].sum(), **guard}
 
-    return jax.jit(step, donate_argnums=(0, 1))
+    return jax.jit(logical.traced_on(mesh, step), donate_argnums=(0, 1))

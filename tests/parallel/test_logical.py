@@ -16,10 +16,13 @@ from affgrasp_jax.models.lora import LoraConfig, apply_lora, split_trainable
 from affgrasp_jax.models.qwen2_5_vl import TEXT_LORA_TARGET, Qwen2_5_VLConfig, Qwen2_5_VLForConditionalGeneration
 from affgrasp_jax.models.sam2 import Sam2Config, Sam2Model
 from affgrasp_jax.parallel.logical import (
+    ACTIVATIONS,
     ROLLOUT,
     TRAINING,
+    activations_on,
     logical_spec,
     path_name,
+    pin,
     place,
     place_rows,
     shardings,
@@ -98,6 +101,33 @@ def test_indivisible_or_reused_axes_are_dropped_or_strict_errors():
         logical_spec(("embd",), (8,), MESH, TRAINING)
     with pytest.raises(ValueError, match="do not match"):
         logical_spec(("embed",), (8, 8), MESH, TRAINING)
+
+
+def test_activations_keep_their_rows_on_data_x_fsdp_and_their_width_whole():
+    # an attention activation: rows take fsdp before its 16 heads can, heads take tensor
+    assert logical_spec(("batch", "length", "heads", "head_dim"), (4, 64, 16, 8), MESH, ACTIVATIONS) == P(
+        ("data", "fsdp"), None, "tensor", None
+    )
+    # the width a weight would split over fsdp stays whole in an activation
+    assert logical_spec(("batch", "length", "embed"), (4, 64, 512), MESH, ACTIVATIONS) == P(
+        ("data", "fsdp"), None, None
+    )
+
+
+def test_pin_constrains_only_inside_activations_on():
+    def jaxpr(x):
+        return str(jax.make_jaxpr(lambda x: pin(x, "batch", "embed") * 2)(x))
+
+    x = jax.numpy.ones((4, 8))
+    assert "sharding_constraint" not in jaxpr(x)
+    with activations_on(make_mesh()):
+        inside = jaxpr(x)
+    assert "sharding_constraint" in inside and "P(('data', 'fsdp'), None)" in inside
+    assert "sharding_constraint" not in jaxpr(x)  # reset on leaving
+    # 3 rows cannot split over data x fsdp = 4: left to the partitioner, not forced whole
+    rows = jax.numpy.ones((3, 8))
+    with activations_on(MESH):
+        assert pin(rows, "batch", "embed") is rows
 
 
 def test_the_optimizer_state_follows_its_parameter():

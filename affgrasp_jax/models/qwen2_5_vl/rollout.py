@@ -31,6 +31,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 
 from affgrasp_jax.config import ConfigError, register_preset
+from affgrasp_jax.models import stacked
 from affgrasp_jax.parallel.logical import TRAINING, LogicalRules, named, rows
 
 from .config import END_OF_TEXT, IM_END, Qwen2_5_VLConfig
@@ -270,6 +271,8 @@ class RolloutEngine:
         self.suppressed = tuple(sorted({t for t in vision if 0 <= t < vocab})) if config.suppress_vision_tokens else ()
         self.num_compilations = 0
         self._buffers: dict[tuple[int, int], KVCache] = {}
+        # no activation pins (parallel.logical.pin): in the training layout a decode step's few rows
+        # are cheaper to move than the weights the pins would gather at every token
         self.prefill = jax.jit(self._prefill)
         self.decode = jax.jit(self._decode, donate_argnums=(1,))
 
@@ -286,11 +289,12 @@ class RolloutEngine:
     def _constrain_cache(self, cache: KVCache) -> KVCache:
         if self.mesh is None:
             return cache
-        sharding = named(self.mesh, CACHE_AXES, cache.keys.shape, self.rules)
-        return cache.replace(
-            keys=jax.lax.with_sharding_constraint(cache.keys, sharding),
-            values=jax.lax.with_sharding_constraint(cache.values, sharding),
-        )
+
+        def pin(a: jax.Array) -> jax.Array:
+            axes = CACHE_AXES[-a.ndim :]  # one layer's array of an unstacked cache lacks the layers axis
+            return jax.lax.with_sharding_constraint(a, named(self.mesh, axes, a.shape, self.rules))
+
+        return cache.replace(keys=jax.tree.map(pin, cache.keys), values=jax.tree.map(pin, cache.values))
 
     def _prefill(self, states, input_ids, attention_mask, position_ids, pixel_values, vision_layout):
         """Last-position float32 logits (B, V) and the prompt's KV cache (B rows, prompt-length slots)."""
@@ -322,7 +326,11 @@ class RolloutEngine:
         stop = jnp.asarray(cfg.stop_token_ids or (-1,), jnp.int32)
         # prefix sharing: each row attends to its prompt's keys/values, kept once per prompt
         prefix = SharedPrefix(keys=prompt_cache.keys, values=prompt_cache.values, mask=prompt_mask, group=group)
-        cache = self._constrain_cache(buffer.replace(index=jnp.zeros((), jnp.int32), prefix=prefix))
+        cache = buffer.replace(index=jnp.zeros((), jnp.int32), prefix=prefix)
+        unrolled = not self.model_config.scan_layers
+        if unrolled:  # each layer's weights and cache split out once, not at every token (models.stacked)
+            states, cache = stacked.unstack(states), cache.unstack()
+        cache = self._constrain_cache(cache)
         # the own slots are all visible: the causal mask hides those not written yet
         mask = self._constrain(jnp.ones((rows, n), prompt_mask.dtype))
         token, logprob = sample_step(jnp.repeat(logits, group, axis=0), keys, jnp.asarray(0), cfg, self.suppressed)
@@ -363,7 +371,7 @@ class RolloutEngine:
             "completion_mask": valid,
             "logprobs": logprobs,
             "steps": steps,
-        }, cache.replace(prefix=None)
+        }, cache.restack() if unrolled else cache.replace(prefix=None)
 
     def _buffer_shardings(self, cache: KVCache) -> KVCache:
         """Where the decode cache ``cache`` (concrete or abstract) lives on the mesh."""

@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 from flax import nnx, struct
 
 from affgrasp_jax.models import stacked
-from affgrasp_jax.parallel.logical import declare
+from affgrasp_jax.parallel.logical import declare, pin
 
 from .config import TextConfig
 from .layers import GatedMLP, RMSNorm, linear, masked_softmax
@@ -59,7 +60,21 @@ class KVCache:
     @property
     def max_len(self) -> int:
         """Slots per row (not counting a shared prefix)."""
-        return self.keys.shape[3]
+        return self.keys[0].shape[2]  # layer 0's, stacked or not
+
+    def unstack(self) -> "KVCache":
+        """This cache with its layers' keys and values (its prefix's too) as arrays of their own
+        (``stacked.Unstacked``), for unrolled layers that read and write them inside a loop of
+        their own (``stacked.unstack``); ``restack`` turns it back."""
+
+        rows, prefix = stacked.Unstacked.rows, self.prefix
+        if prefix is not None:
+            prefix = prefix.replace(keys=rows(prefix.keys), values=rows(prefix.values))
+        return self.replace(keys=rows(self.keys), values=rows(self.values), prefix=prefix)
+
+    def restack(self) -> "KVCache":
+        """``unstack``'s cache stacked again (without its prefix)."""
+        return self.replace(keys=jnp.stack(self.keys.layers), values=jnp.stack(self.values.layers), prefix=None)
 
 
 @struct.dataclass
@@ -69,7 +84,7 @@ class LayerCache:
 
     keys: jax.Array
     values: jax.Array
-    layer: jax.Array
+    layer: jax.Array | None  # None: ``keys`` and ``values`` are this layer's own (``KVCache.unstack``)
     slot: jax.Array
     prefix: SharedPrefix | None
 
@@ -101,15 +116,22 @@ class Attention(nnx.Module):
         q = apply_rotary(self.q_proj(x).reshape(b, t, self.num_heads, self.head_dim), cos, sin)
         k = apply_rotary(self.k_proj(x).reshape(b, t, self.num_kv, self.head_dim), cos, sin).transpose(0, 2, 1, 3)
         v = self.v_proj(x).reshape(b, t, self.num_kv, self.head_dim).transpose(0, 2, 1, 3)
+        q = pin(q, "batch", "length", "heads", "head_dim")
+        k, v = (pin(a, "batch", "kv_heads", "length", "head_dim") for a in (k, v))
         new_cache = prefix = None
         if cached is not None:
             zero = jnp.zeros((), jnp.int32)
-            where = (cached.layer, zero, zero, cached.slot, zero)
-            keys = jax.lax.dynamic_update_slice(cached.keys, k[None].astype(cached.keys.dtype), where)
-            values = jax.lax.dynamic_update_slice(cached.values, v[None].astype(cached.values.dtype), where)
+            own = cached.layer is None
+            where = (zero, zero, cached.slot, zero) if own else (cached.layer, zero, zero, cached.slot, zero)
+            k, v = (a if own else a[None] for a in (k, v))
+            keys = jax.lax.dynamic_update_slice(cached.keys, k.astype(cached.keys.dtype), where)
+            values = jax.lax.dynamic_update_slice(cached.values, v.astype(cached.values.dtype), where)
             new_cache = (keys, values)
-            k = jax.lax.dynamic_index_in_dim(keys, cached.layer, keepdims=False)
-            v = jax.lax.dynamic_index_in_dim(values, cached.layer, keepdims=False)
+            if own:
+                k, v = keys, values
+            else:
+                k = jax.lax.dynamic_index_in_dim(keys, cached.layer, keepdims=False)
+                v = jax.lax.dynamic_index_in_dim(values, cached.layer, keepdims=False)
             prefix = cached.prefix
         q = q.reshape(b, t, self.num_kv, self.num_heads // self.num_kv, self.head_dim)
         out = grouped_attention(q, k.astype(x.dtype), v.astype(x.dtype), mask, self.head_dim**-0.5, prefix)
@@ -224,18 +246,26 @@ class TextModel(nnx.Module):
             position_ids, self.cfg.head_dim, self.cfg.rope_theta, self.cfg.mrope_section, self.dtype
         )
         prefix = None if cache is None else cache.prefix
-        layer_ids = jnp.arange(self.cfg.num_hidden_layers, dtype=jnp.int32)
+        # numpy: an unrolled layer's index is a constant, which picks its own arrays of an unstacked cache
+        layer_ids = np.arange(self.cfg.num_hidden_layers, dtype=np.int32)
         prefixes = None if prefix is None else (prefix.keys, prefix.values)
 
         def body(layer: DecoderLayer, carry, xs):
             x, kv = carry
+            x = pin(x, "batch", "length", "embed")
             i, layer_prefix = xs
             cached = None
             if kv is not None:
                 view = None if layer_prefix is None else prefix.replace(keys=layer_prefix[0], values=layer_prefix[1])
-                cached = LayerCache(keys=kv[0], values=kv[1], layer=i, slot=start, prefix=view)
-            x, kv = layer(x, cos, sin, mask, cached)
-            return (x, kv), x if output_hidden_states else None
+                if isinstance(kv[0], stacked.Unstacked):
+                    cached = LayerCache(keys=kv[0][i], values=kv[1][i], layer=None, slot=start, prefix=view)
+                else:
+                    cached = LayerCache(keys=kv[0], values=kv[1], layer=i, slot=start, prefix=view)
+            x, written = layer(x, cos, sin, mask, cached)
+            if written is not None and isinstance(kv[0], stacked.Unstacked):
+                written = tuple(part.replace_layer(i, new) for part, new in zip(kv, written))
+            x = pin(x, "batch", "length", "embed")
+            return (x, written), x if output_hidden_states else None
 
         kv = None if cache is None else (cache.keys, cache.values)
         (x, kv), hidden = stacked.scan(
