@@ -249,6 +249,7 @@ class TextModel(nnx.Module):
         # numpy: an unrolled layer's index is a constant, which picks its own arrays of an unstacked cache
         layer_ids = np.arange(self.cfg.num_hidden_layers, dtype=np.int32)
         prefixes = None if prefix is None else (prefix.keys, prefix.values)
+        own_arrays = cache is not None and isinstance(cache.keys, stacked.Unstacked)  # KVCache.unstack's
 
         def body(layer: DecoderLayer, carry, xs):
             x, kv = carry
@@ -257,12 +258,12 @@ class TextModel(nnx.Module):
             cached = None
             if kv is not None:
                 view = None if layer_prefix is None else prefix.replace(keys=layer_prefix[0], values=layer_prefix[1])
-                if isinstance(kv[0], stacked.Unstacked):
+                if own_arrays:
                     cached = LayerCache(keys=kv[0][i], values=kv[1][i], layer=None, slot=start, prefix=view)
                 else:
                     cached = LayerCache(keys=kv[0], values=kv[1], layer=i, slot=start, prefix=view)
             x, written = layer(x, cos, sin, mask, cached)
-            if written is not None and isinstance(kv[0], stacked.Unstacked):
+            if own_arrays:
                 written = tuple(part.replace_layer(i, new) for part, new in zip(kv, written))
             x = pin(x, "batch", "length", "embed")
             return (x, written), x if output_hidden_states else None
