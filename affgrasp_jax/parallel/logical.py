@@ -11,9 +11,12 @@ Both model ports declare a logical axis name per dimension of every variable (me
   ``tensor``. The largest dimension, not the model width, takes ``fsdp``: with the width split
   (MaxText's default) the 7B's GRPO prefill and update no longer fit a v5e-16 chip
   (docs/results/plan.md).
-- ``ROLLOUT``: the decode's. The same, except that no weight is split over ``fsdp``: a decode step
-  reads every layer once per token, and a gathered weight would cross the interconnect at every
-  token. A rollout mesh's ``fsdp`` axis only splits rows.
+- ``ROLLOUT``: the decode's. No layer's weight is split over ``fsdp``: a decode step reads every
+  layer once per token, and a gathered weight would cross the interconnect at every token; a
+  rollout mesh's ``fsdp`` axis splits rows. The vocabulary is split over every mesh axis: the
+  embedding is a lookup, and the LM head's logits stay split, because the rollout samples each
+  vocabulary shard where it lies (``models.qwen2_5_vl.sampling``), so each chip reads its
+  1/devices of the two largest weights.
 
 A name a table does not list is replicated (norms, head dims, LoRA ranks, conv windows, the
 ``layers`` axis of stacked layers). The dimensions take their mesh axes largest first (the first
@@ -100,7 +103,7 @@ TRAINING: LogicalRules = MappingProxyType(
 
 ROLLOUT: LogicalRules = MappingProxyType(
     {name: tuple(a for a in _axes(axes) if a != "fsdp") for name, axes in TRAINING.items() if axes != "fsdp"}
-    | {"batch": ("data", "fsdp")}
+    | {"batch": ("data", "fsdp"), "vocab": ("data", "fsdp", "tensor")}
 )
 
 

@@ -74,14 +74,15 @@ def test_every_variable_of_both_ports_names_its_axes(build):
         ("model/layers/self_attn/q_proj/lora_b", P(None, None, ("fsdp", "tensor")), P(None, None, "tensor")),
         ("visual/blocks/attn/qkv/kernel", P(None, None, ("fsdp", "tensor")), P(None, None, "tensor")),
         ("visual/merger/fc2/kernel", P(("fsdp", "tensor"), None), P("tensor", None)),
-        ("model/embed_tokens/weight", P(("fsdp", "tensor"), None), P("tensor", None)),
-        ("lm_head/weight", P(("fsdp", "tensor"), None), P("tensor", None)),
+        ("model/embed_tokens/weight", P(("fsdp", "tensor"), None), P(("data", "fsdp", "tensor"), None)),
+        ("lm_head/weight", P(("fsdp", "tensor"), None), P(("data", "fsdp", "tensor"), None)),
         ("model/norm/weight", P(None), P(None)),
     ],
 )
 def test_the_two_layouts_place_the_text_model(path, training, rollout):
     """Training splits each weight's largest dimension over fsdp (the first of equals), heads, MLP columns
-    and the vocabulary over tensor too; the rollout never splits a weight over fsdp."""
+    and the vocabulary over tensor too; the rollout splits no layer's weight over fsdp, and the vocabulary
+    over every axis (it is sampled per shard)."""
     flat = {path_name(p): v for p, v in nnx.to_flat_state(nnx.state(nnx.eval_shape(_qwen_with_adapters)))}
     names = variable_axes(flat[path])
     shape = tuple(4 * d for d in flat[path].get_value().shape)  # every split divides

@@ -19,8 +19,8 @@ from __future__ import annotations
 
 import bisect
 import dataclasses
+import functools
 import logging
-import math
 from typing import Any, Sequence
 
 import jax
@@ -32,11 +32,12 @@ from jax.sharding import PartitionSpec as P
 
 from affgrasp_jax.config import ConfigError, register_preset
 from affgrasp_jax.models import stacked
-from affgrasp_jax.parallel.logical import TRAINING, LogicalRules, named, rows
+from affgrasp_jax.parallel.logical import TRAINING, LogicalRules, logical_spec, named, rows
 
 from .config import END_OF_TEXT, IM_END, Qwen2_5_VLConfig
 from .modeling import forward, prepare_inputs
 from .rope import continuation_position_ids
+from .sampling import sample_step
 from .text import KVCache, SharedPrefix
 
 log = logging.getLogger(__name__)
@@ -52,7 +53,9 @@ class SamplerConfig:
     samples per prompt. Prompts are left-padded to the smallest ``prompt_buckets`` length that holds them.
     ``suppress_vision_tokens`` keeps the model's image/video pad and vision start/end tokens out of
     completions (a sampled image-pad token would claim image features in a teacher-forced pass);
-    like top-k / top-p it shapes what is drawn, not the log-probs.
+    like top-k / top-p it shapes what is drawn, not the log-probs. On a mesh, untruncated sampling
+    and greedy decoding draw per vocabulary shard (``sampling.sample_step``); top-k / top-p gather
+    each row's logits.
     """
 
     max_new_tokens: int = 256
@@ -132,79 +135,6 @@ class Rollout:
     lengths: jax.Array
     decode_steps: jax.Array
     text: list[str] | None = struct.field(pytree_node=False, default=None)
-
-
-def truncate_logits(logits: jax.Array, top_k: int, top_p: float) -> jax.Array:
-    """``logits`` (B, V) with tokens outside the top-k, then outside the top-p nucleus, set to -inf."""
-    if top_k and top_k < logits.shape[-1]:
-        kth = jax.lax.top_k(logits, top_k)[0][:, -1:]
-        logits = jnp.where(logits < kth, -jnp.inf, logits)
-    if top_p < 1:
-        ordered = jnp.sort(logits, axis=-1)[:, ::-1]
-        probs = jax.nn.softmax(ordered, axis=-1)
-        # keep a token while the mass before it is below top_p (the most likely one is always kept)
-        kept = jnp.sum(jnp.cumsum(probs, axis=-1) - probs < top_p, axis=-1, keepdims=True)
-        threshold = jnp.take_along_axis(ordered, kept - 1, axis=-1)
-        logits = jnp.where(logits < threshold, -jnp.inf, logits)
-    return logits
-
-
-def _last_positive(x: jax.Array) -> jax.Array:
-    """Index of the last entry > 0 along the last axis (0 when there is none)."""
-    return x.shape[-1] - 1 - jnp.argmax(x[..., ::-1] > 0, axis=-1)
-
-
-def draw_from(weights: jax.Array, keys: jax.Array) -> jax.Array:
-    """One token per row of ``weights`` (B, V) >= 0, drawn with probability proportional to its weight.
-
-    The cumulative distribution is inverted at one uniform draw per row, not ``jax.random.categorical``'s
-    V Gumbel draws (on a CPU the random bits for a 32 x 32k vocabulary cost more than the decode
-    step's attention). It is inverted in two levels, over the sums of blocks of about sqrt(V)
-    tokens and then within the chosen block, because a cumulative sum along a whole 32k-151k
-    vocabulary is several times slower than the decode step's matmuls on a CPU. A token of weight
-    0 is never drawn: its cumulative value equals its predecessor's.
-    """
-    rows, vocab = weights.shape
-    block = 128 * max(1, math.ceil(math.sqrt(vocab) / 128))
-    blocks = jnp.pad(weights, ((0, 0), (0, -vocab % block))).reshape(rows, -1, block)
-    sums = blocks.sum(-1)
-    cdf = jnp.cumsum(sums, axis=-1)
-    tiny = float(np.finfo(np.float32).tiny)
-    u = jax.vmap(lambda key: jax.random.uniform(key, (), jnp.float32, minval=tiny))(keys) * cdf[:, -1]
-    chosen = jnp.minimum(jnp.sum(cdf < u[:, None], axis=-1), _last_positive(sums))
-    exclusive = jnp.pad(cdf[:, :-1], ((0, 0), (1, 0)))  # exactly the previous block's cdf, below u
-    before = jnp.take_along_axis(exclusive, chosen[:, None], axis=-1)
-    inside = jnp.take_along_axis(blocks, chosen[:, None, None], axis=1)[:, 0]
-    # the last positive weight of the block takes the rounding slack at its end
-    within = jnp.minimum(jnp.sum(before + jnp.cumsum(inside, axis=-1) < u[:, None], axis=-1), _last_positive(inside))
-    return chosen * block + within
-
-
-def sample_step(
-    logits: jax.Array, keys: jax.Array, step: jax.Array, cfg: SamplerConfig, suppressed: tuple[int, ...] = ()
-) -> tuple[jax.Array, jax.Array]:
-    """(tokens, log-probs) of one step from float32 ``logits`` (B, V); row i draws with ``fold_in(keys[i], step)``.
-
-    Drawing from each row's own key makes a row's samples independent of the batch it sits in
-    (prefix-shared vs repeated prompts, sharded vs not). One pass of ``exp`` serves both the draw
-    and the log-probability ``scaled[token] - log sum exp(scaled)``. Tokens in ``suppressed`` are
-    never drawn (nor picked greedily); the log-probs stay those of the full distribution.
-    """
-    scaled = logits / cfg.logprob_temperature
-    top = jnp.max(scaled, axis=-1, keepdims=True)
-    weights = jnp.exp(scaled - top)
-    log_norm = top[:, 0] + jnp.log(jnp.sum(weights, axis=-1))
-    ids = jnp.asarray(suppressed, jnp.int32)
-    if cfg.greedy:
-        tokens = jnp.argmax(logits.at[:, ids].set(-jnp.inf) if suppressed else logits, axis=-1)
-    else:
-        if cfg.top_k or cfg.top_p < 1:
-            weights = jnp.exp(truncate_logits(scaled, cfg.top_k, cfg.top_p) - top)
-        if suppressed:
-            weights = weights.at[:, ids].set(0.0)
-        tokens = draw_from(weights, jax.vmap(jax.random.fold_in, (0, None))(keys, step))
-    tokens = tokens.astype(jnp.int32)
-    return tokens, jnp.take_along_axis(scaled, tokens[:, None], axis=-1)[:, 0] - log_norm
 
 
 def bucket_length(length: int, buckets: Sequence[int]) -> int:
@@ -296,6 +226,24 @@ class RolloutEngine:
 
         return cache.replace(keys=jax.tree.map(pin, cache.keys), values=jax.tree.map(pin, cache.values))
 
+    def _sample(self, logits: jax.Array, keys: jax.Array, step: jax.Array) -> tuple[jax.Array, jax.Array]:
+        """``sample_step`` on the rows' logits, per vocabulary shard where the layout splits the vocabulary."""
+        cfg = self.config
+        draw = functools.partial(sample_step, cfg=cfg, suppressed=self.suppressed)
+        if self.mesh is None or cfg.top_k or cfg.top_p < 1:
+            return draw(logits, keys, step)
+        spec = logical_spec(("batch", "vocab"), logits.shape, self.mesh, self.rules)
+        vocab_axes = (spec[1],) if isinstance(spec[1], str) else tuple(spec[1] or ())
+        if int(np.prod([self.mesh.shape[a] for a in vocab_axes])) == 1:
+            return draw(logits, keys, step)
+        per_row = P(spec[0])
+        return jax.shard_map(
+            functools.partial(draw, vocab_axes=vocab_axes),
+            mesh=self.mesh,
+            in_specs=(spec, per_row, P()),
+            out_specs=(per_row, per_row),
+        )(logits, keys, step)
+
     def _prefill(self, states, input_ids, attention_mask, position_ids, pixel_values, vision_layout):
         """Last-position float32 logits (B, V) and the prompt's KV cache (B rows, prompt-length slots)."""
         self._traced("prefill", input_ids.shape)
@@ -333,7 +281,7 @@ class RolloutEngine:
         cache = self._constrain_cache(cache)
         # the own slots are all visible: the causal mask hides those not written yet
         mask = self._constrain(jnp.ones((rows, n), prompt_mask.dtype))
-        token, logprob = sample_step(jnp.repeat(logits, group, axis=0), keys, jnp.asarray(0), cfg, self.suppressed)
+        token, logprob = self._sample(jnp.repeat(logits, group, axis=0), keys, jnp.asarray(0, jnp.int32))
         tokens = jnp.full((rows, n), cfg.pad_token_id, jnp.int32).at[:, 0].set(token)
         logprobs = jnp.zeros((rows, n), jnp.float32).at[:, 0].set(logprob)
         valid = jnp.zeros((rows, n), jnp.int32).at[:, 0].set(1)
@@ -354,7 +302,7 @@ class RolloutEngine:
                 position_ids=position,
                 cache=cache,
             )
-            new, logprob = sample_step(out.logits[:, -1].astype(jnp.float32), keys, step, cfg, self.suppressed)
+            new, logprob = self._sample(out.logits[:, -1].astype(jnp.float32), keys, step)
             new = jnp.where(finished, cfg.pad_token_id, new)
             tokens = jax.lax.dynamic_update_slice_in_dim(tokens, new[:, None], step, axis=1)
             logprobs = jax.lax.dynamic_update_slice_in_dim(

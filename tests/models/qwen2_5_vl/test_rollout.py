@@ -13,7 +13,8 @@ from flax import nnx
 from affgrasp_jax.config import ConfigError, preset
 from affgrasp_jax.models import lora
 from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration, forward, prepare_inputs
-from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig, draw_from, sample_step, truncate_logits
+from affgrasp_jax.models.qwen2_5_vl.rollout import RolloutEngine, SamplerConfig
+from affgrasp_jax.models.qwen2_5_vl.sampling import draw_from, sample_step, truncate_logits
 from tests.helpers.tiny_qwen import tiny_qwen_config
 
 torch = pytest.importorskip("torch")

@@ -1,5 +1,6 @@
 """A rollout sharded over 8 fake CPU devices (rows over data/fsdp, heads over tensor) equals the single-device one,
-in the training layout and in the rollout layout (a LoRA policy merged and resharded onto data 2 x tensor 4).
+in the training layout and in the rollout layout (a LoRA policy merged and resharded onto data 2 x tensor 4,
+greedy and sampled per vocabulary shard).
 
 Runs in a subprocess: XLA_FLAGS must be set before jax starts, and the rest of the suite keeps one device.
 """
@@ -10,6 +11,7 @@ import textwrap
 
 SCRIPT = textwrap.dedent(
     """
+    import re
     import jax, numpy as np
     from flax import nnx
     from affgrasp_jax.config import preset
@@ -62,6 +64,9 @@ SCRIPT = textwrap.dedent(
     pgraph, trainable, frozen = split_trainable(policy)
     greedy = dataclasses.replace(sampler, temperature=0.0, group_size=1, max_new_tokens=8)
     ref = RolloutEngine(pgraph, cfg, greedy).generate((trainable, frozen), ids, mask, pixels, grids)
+    untruncated = dataclasses.replace(sampler, top_k=0)
+    ref_sampled = RolloutEngine(pgraph, cfg, untruncated).generate((trainable, frozen), ids, mask, pixels, grids,
+                                                                    keys=keys)
     plain = RolloutEngine(graphdef, cfg, greedy).generate(state, ids, mask, pixels, grids)
     assert not np.array_equal(np.asarray(plain.logprobs), np.asarray(ref.logprobs))
 
@@ -78,8 +83,29 @@ SCRIPT = textwrap.dedent(
     np.testing.assert_array_equal(np.asarray(out.completion_ids), np.asarray(ref.completion_ids))
     np.testing.assert_array_equal(np.asarray(out.completion_mask), np.asarray(ref.completion_mask))
     merged_diff = float(np.abs(np.asarray(out.logprobs) - np.asarray(ref.logprobs)).max())
-    print(f"MERGED_LOGPROB_DIFF {merged_diff:.3e}")
-    assert merged_diff <= 1e-5
+
+    # the vocabulary lies over all 8 chips, and sampling draws each shard where it lies
+    embedding = merged["model"]["embed_tokens"]["weight"].get_value()
+    assert embedding.sharding.spec == P(("data", "fsdp", "tensor"), None), embedding.sharding
+    engine = RolloutEngine(layout.graphdef, cfg, untruncated, roll_mesh, rules=ROLLOUT)
+    out = engine.generate((merged,), ids, mask, pixels, grids, keys=keys)
+    np.testing.assert_array_equal(np.asarray(out.completion_ids), np.asarray(ref_sampled.completion_ids))
+    np.testing.assert_array_equal(np.asarray(out.completion_mask), np.asarray(ref_sampled.completion_mask))
+    sampled_diff = float(np.abs(np.asarray(out.logprobs) - np.asarray(ref_sampled.logprobs)).max())
+    assert merged_diff <= 1e-5 and sampled_diff <= 1e-5
+
+    # the decode gathers per-row figures of each shard, never a row's logits; top-k needs whole rows
+    def gathered_widths(engine):
+        prepared = engine.prepare(ids, mask, grids)
+        logits, prompt_cache = engine.run_prefill((merged,), prepared, jax.numpy.asarray(pixels))
+        hlo = engine.lower_decode((merged,), prepared, logits, prompt_cache, keys).compile().as_text()
+        shapes = [line.split("=")[1] for line in hlo.splitlines() if re.search(r" all-gather(-start)?[(]", line)]
+        return {int(d) for shape in shapes for d in shape.split("[")[1].split("]")[0].split(",") if d}
+
+    assert cfg.text.vocab_size not in gathered_widths(engine)
+    truncated = RolloutEngine(layout.graphdef, cfg, sampler, roll_mesh, rules=ROLLOUT)
+    assert cfg.text.vocab_size in gathered_widths(truncated)
+    print(f"MERGED_LOGPROB_DIFF greedy {merged_diff:.3e} sampled {sampled_diff:.3e}")
     """
 )
 
