@@ -87,6 +87,25 @@ def test_template_records_hold_the_true_answer_and_earn_full_rewards(synth_root,
     assert rules["prompt_version"] == PROMPT_VERSION and 0 < len(rules["examples"]) <= CotConfig().rule_examples
 
 
+def test_brief_template_records_pass_the_same_checks_in_fewer_words(synth_root, tmp_path):
+    full = {r["sample_id"]: r for r in _records(_ran(run_cot(_cfg(synth_root), tmp_path / "full"), tmp_path / "full"))}
+    brief = _records(_ran(run_cot(_cfg(synth_root, template_style="brief"), tmp_path / "b"), tmp_path / "b"))
+    assert len(brief) == len(full) > 0 and {r["backend"] for r in brief} == {"template:brief"}
+    responses = [f"<think>{r['think']}</think><answer>{json.dumps(r['answer'])}</answer>" for r in brief]
+    rewards = score(responses, [r["answer"] for r in brief], [(840, 840)] * len(brief))
+    np.testing.assert_array_equal(rewards["thinking_format"], 1.0)
+    np.testing.assert_array_equal(rewards["non_repeat"], 1.0)
+    np.testing.assert_allclose(rewards["accuracy"], 3.0)
+    for record in brief:
+        assert record["answer"] == full[record["sample_id"]]["answer"]
+        assert len(record["think"]) < len(full[record["sample_id"]]["think"]) / 2
+
+
+def _ran(summary: dict[str, Any], out: Path) -> Path:
+    assert summary["counts"]["dropped"] == 0, summary
+    return out
+
+
 def _sample(question: str, answer: str | None = None, object_class: str = "mug", parts=("handle",)):
     return AffordanceSample(
         sample_id=f"id-{object_class}-{len(question)}",

@@ -73,11 +73,13 @@ class CotConfig:
     the checks or the verifier is corrected or written again, ``max_rounds`` times in all, then
     dropped. ``max_consecutive_failures`` requests failing in a row (after their retries) stop the
     run with the last error. ``limit`` > 0 takes the first ``limit`` entries of the subset.
-    ``image_format`` is how images travel inside the messages.
+    ``image_format`` is how images travel inside the messages. ``template_style`` ``brief`` makes
+    the template backend write each reasoning step in a few words (a small model's completion budget).
     """
 
     data: DataConfig = dataclasses.field(default_factory=lambda: DataConfig(subset="synth_reasoning_train"))
     backend: BackendName = "template"
+    template_style: Literal["full", "brief"] = "full"
     endpoint: EndpointConfig = dataclasses.field(default_factory=EndpointConfig)
     qwen: QwenBackendConfig = dataclasses.field(default_factory=QwenBackendConfig)
     rule_examples: int = 8

@@ -56,7 +56,7 @@ def make_backend(cfg: CotConfig) -> Backend:
         return EndpointBackend(cfg.endpoint)
     if cfg.backend == "qwen":
         return QwenBackend.from_config(cfg.qwen, cfg.data.image_size)
-    return TemplateBackend()
+    return TemplateBackend(cfg.template_style)
 
 
 def backend_label(backend: Backend, cfg: CotConfig) -> str:
@@ -65,7 +65,7 @@ def backend_label(backend: Backend, cfg: CotConfig) -> str:
         return f"endpoint:{cfg.endpoint.model}"
     if isinstance(backend, QwenBackend):
         return f"qwen:{Path(cfg.qwen.checkpoint).name}"
-    return backend.name
+    return backend.name if cfg.template_style == "full" else f"{backend.name}:{cfg.template_style}"
 
 
 class _Calls:

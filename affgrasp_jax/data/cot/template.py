@@ -13,11 +13,13 @@ from __future__ import annotations
 
 import json
 import zlib
-from typing import Any, Sequence
+from typing import Any, Literal, Sequence
 
 from affgrasp_jax.data.cot.backends import Request
 from affgrasp_jax.data.cot.facts import Facts
 from affgrasp_jax.rl.parsing import answer_content, think_content, thinking_format_ok
+
+TemplateStyle = Literal["full", "brief"]
 
 RULES = (
     "Step 1: read the instruction for the action it needs and the goal behind it, then list the objects on the "
@@ -41,12 +43,17 @@ def _pick(facts: Facts, slot: str, options: Sequence[str]) -> str:
     return options[zlib.crc32(f"{facts.sample_id}/{slot}".encode()) % len(options)]
 
 
-def _region(x: float, y: float, size: int) -> str:
-    """Where ``(x, y)`` is in a ``size`` square: ``the upper left part of the image``."""
+def _place(x: float, y: float, size: int) -> str:
+    """Which ninth of a ``size`` square ``(x, y)`` is in: ``upper left``, ``right``, ``centre``."""
     row = ("upper", "", "lower")[min(2, int(3 * y / size))]
     col = ("left", "", "right")[min(2, int(3 * x / size))]
-    words = " ".join(w for w in (row, col) if w)
-    return f"the {words} part of the image" if words else "the centre of the image"
+    return " ".join(w for w in (row, col) if w) or "centre"
+
+
+def _region(x: float, y: float, size: int) -> str:
+    """Where ``(x, y)`` is in a ``size`` square: ``the upper left part of the image``."""
+    place = _place(x, y, size)
+    return "the centre of the image" if place == "centre" else f"the {place} part of the image"
 
 
 def _centre(boxes: Sequence[Sequence[float]]) -> tuple[float, float]:
@@ -118,14 +125,33 @@ def reasoning_sentences(facts: Facts) -> list[str]:
     return sentences
 
 
-def template_think(facts: Facts) -> str:
-    """The reasoning as one text: the sentences, each closed by '.'."""
-    return " ".join(f"{s}." for s in reasoning_sentences(facts))
+def brief_sentences(facts: Facts) -> list[str]:
+    """The same steps as ``reasoning_sentences`` in a few words each: the action and the object (with
+    the colour or place that tells it apart), the part, and where each piece of it shows."""
+    cls, methods = facts.object_class, _series(facts.aff_methods or ("grasp",))
+    thing = f"{facts.colour} {cls}" if facts.colour and facts.colour_named else cls
+    sentences = [f"{methods.capitalize()} the {thing}" + (f" {facts.relation}" if facts.relation else "")]
+    pieces = len(facts.items)
+    if facts.whole:
+        sentences.append(f"The whole {cls}")
+    else:
+        sentences.append(f"By its {_series(facts.aff_parts)}" + (f", {pieces} pieces" if pieces > 1 else ""))
+    places = [_place(*item["point"], facts.size) for item in facts.items]
+    # a sentence repeated word for word would cost the non-repeat reward: number the pieces then
+    numbered = len(set(places)) < len(places)
+    sentences += [f"Piece {k} at {p}" if numbered else f"At {p}" for k, p in enumerate(places, 1)]
+    return sentences
 
 
-def template_response(facts: Facts) -> str:
+def template_think(facts: Facts, style: TemplateStyle = "full") -> str:
+    """The reasoning as one text: the sentences (``brief_sentences`` for the ``brief`` style), each closed by '.'."""
+    sentences = brief_sentences(facts) if style == "brief" else reasoning_sentences(facts)
+    return " ".join(f"{s}." for s in sentences)
+
+
+def template_response(facts: Facts, style: TemplateStyle = "full") -> str:
     """``<think>`` the reasoning ``</think><answer>`` the true answer ``</answer>``."""
-    return f"<think>{template_think(facts)}</think><answer>{facts.answer_json()}</answer>"
+    return f"<think>{template_think(facts, style)}</think><answer>{facts.answer_json()}</answer>"
 
 
 def review(facts: Facts, response: str) -> list[str]:
@@ -149,9 +175,14 @@ def review(facts: Facts, response: str) -> list[str]:
 
 
 class TemplateBackend:
-    """Writes every step from the request's facts; see the module docstring."""
+    """Writes every step from the request's facts; see the module docstring. ``style`` ``brief``
+    writes the reasoning in a few words a step (``brief_sentences``), for small models with short
+    completion budgets."""
 
     name = "template"
+
+    def __init__(self, style: TemplateStyle = "full") -> None:
+        self.style = style
 
     def complete(self, request: Request) -> str:
         """The step's text: a reasoning, the rules, a CoT response or a verdict with the response."""
@@ -170,11 +201,14 @@ class TemplateBackend:
                 + f" Final answer: {facts.answer_json()}"
             )
         if request.step == "write":
-            return template_response(facts)
+            return template_response(facts, self.style)
         problems = review(facts, request.reviewed or "")
         if not problems:
             return (
                 f"<reason>The reasoning finds the object, its part and the action from the scene.</reason>"
                 f"<validation>Valid</validation>{request.reviewed}"
             )
-        return f"<reason>{'; '.join(problems)}</reason><validation>Invalid</validation>{template_response(facts)}"
+        return (
+            f"<reason>{'; '.join(problems)}</reason><validation>Invalid</validation>"
+            f"{template_response(facts, self.style)}"
+        )
