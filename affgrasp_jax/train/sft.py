@@ -37,6 +37,7 @@ from affgrasp_jax.data.config import SynthConfig
 from affgrasp_jax.data.ragnet import open_subset, open_subsets
 from affgrasp_jax.errors import InputError
 from affgrasp_jax.prompting import SHORT_TEMPLATE, SegmentConfig
+from affgrasp_jax.rl.parsing import answer_content
 from affgrasp_jax.shipped import SHIPPED_SEGMENT
 from affgrasp_jax.train import policy
 from affgrasp_jax.train.chat_batches import ChatBatch
@@ -57,11 +58,12 @@ class SftTrainConfig(PolicyRunConfig):
 
     ``lora.rank`` 0 with ``train_extra`` a regex of parameter paths is full fine-tuning of those
     (the default: the text model, the vision tower frozen). ``cot`` is a CoT JSONL of ``affgrasp
-    data cot`` (empty: template targets). ``batch_size`` samples make one optimizer step, their
-    gradient accumulated over ``micro_batches`` chunks; ``steps`` 0 runs ``epochs`` passes over the
-    training samples. ``max_target_tokens`` bounds a target (reasoning, answer, end of turn): a
-    longer one is left out of its batch, counted and logged. ``prompt_buckets`` are the prompt
-    lengths the held-out greedy rollout pads to.
+    data cot`` (empty: template targets); ``answers_only`` drops the reasoning from every target
+    (``<answer>items</answer>``: the plain-SFT row of the paper's ablation). ``batch_size`` samples
+    make one optimizer step, their gradient accumulated over ``micro_batches`` chunks; ``steps`` 0
+    runs ``epochs`` passes over the training samples. ``max_target_tokens`` bounds a target
+    (reasoning, answer, end of turn): a longer one is left out of its batch, counted and logged.
+    ``prompt_buckets`` are the prompt lengths the held-out greedy rollout pads to.
     """
 
     steps: int = 0
@@ -70,6 +72,7 @@ class SftTrainConfig(PolicyRunConfig):
         default_factory=lambda: dataclasses.replace(C.preset(OptimConfig, "sft"), warmup_steps=3)
     )
     cot: str = ""
+    answers_only: bool = False
     batch_size: int = C.number(32, ge=1)
     micro_batches: int = C.number(1, ge=1)
     epochs: float = 1.0
@@ -268,7 +271,9 @@ def train_sft(
     steps = resolved_steps(cfg, len(train_subset))
     if trainer is None:
         trainer = SftTrainer(cfg, steps)
-    elif trainer.cfg != dataclasses.replace(cfg, steps=steps, cot=trainer.cfg.cot):  # the trainer never reads cot
+    elif trainer.cfg != dataclasses.replace(
+        cfg, steps=steps, cot=trainer.cfg.cot, answers_only=trainer.cfg.answers_only
+    ):  # the trainer reads neither: the targets are made here
         raise ValueError("the trainer was built for another config")
     policy.log_start("SFT", trainer)
     held_out = (
@@ -290,6 +295,8 @@ def train_sft(
             )
             for index, sid, items, ok in zip(batch["index"], prompts.sample_ids, prompts.targets, prompts.valid)
         ]
+        if cfg.answers_only:
+            texts = [text and f"<answer>{answer_content(text)}</answer>" for text in texts]
         return trainer.batch(prompts, texts)
 
     batches = policy.train_batches(train_subset, cfg.segment, steps=steps, batch_size=cfg.batch_size, seed=cfg.seed)

@@ -169,6 +169,14 @@ def test_only_samples_with_a_cot_record_train(trainer, synth_root, tmp_path):
     assert resolved_steps(dataclasses.replace(trainer.cfg, steps=0, epochs=3.0), 5) == 4
 
 
+def test_answers_only_targets_drop_the_reasoning(trainer, tmp_path, monkeypatch):
+    texts: list[str] = []
+    batch = trainer.batch
+    monkeypatch.setattr(trainer, "batch", lambda prompts, targets: texts.extend(targets) or batch(prompts, targets))
+    train_sft(dataclasses.replace(trainer.cfg, answers_only=True), tmp_path / "run", trainer=trainer, stop_after=1)
+    assert texts and all(t.startswith("<answer>[{") and t.endswith("</answer>") for t in texts if t)
+
+
 def test_a_broken_cot_file_is_a_clear_error(synth_root, tmp_path):
     good = _cot_file(tmp_path / "cot.jsonl", synth_root, ["a"], 112)
     broken = tmp_path / "broken.jsonl"
