@@ -1,4 +1,5 @@
-"""GRPO rewards: thinking format, answer format, accuracy, non-repeat and an affordance-label term.
+"""GRPO rewards: thinking format, answer format, accuracy, non-repeat, an affordance-label term and a
+dense box IoU term.
 
 Two layers:
 
@@ -31,7 +32,7 @@ from affgrasp_jax.rl.assignment import linear_sum_assignment
 from affgrasp_jax.rl.extra_rewards import check_spec, extra_scores
 from affgrasp_jax.rl.parsing import ParsedResponses, TargetArrays, encode_targets, parse_responses
 
-COMPONENTS = ("thinking_format", "answer_format", "accuracy", "non_repeat", "affordance")
+COMPONENTS = ("thinking_format", "answer_format", "accuracy", "non_repeat", "affordance", "box_iou")
 
 # Batches are padded to a power of two between these sizes; larger ones run in chunks. The item
 # and sentence axes are cut to a power of two that holds the batch's longest (at least these),
@@ -53,6 +54,8 @@ class RewardConfig:
     < ``box_l1_threshold`` and point distance < ``point_threshold``. Those two are pixels of an image
     whose longer side is ``threshold_size`` (0: of any image): with it set they scale with each
     image's longer side, so the paper's 10 px and 30 px at 840 px are 1.33 px and 4 px at 112 px.
+    ``box_iou`` (weight ``w_box_iou``) is the matched pairs' box IoU itself, 0..1: a reward that
+    grows with every pixel a box gains, where the accuracy's thresholds pay in steps.
     ``extra``: the user's own reward functions (``module:function`` or ``file.py:function``, TRL's
     convention: ``rl.extra_rewards``), weighted by ``extra_weights`` (empty: 1 each) into the total.
     """
@@ -78,6 +81,7 @@ class RewardConfig:
     w_accuracy: float = 1.0
     w_non_repeat: float = 1.0
     w_affordance: float = 0.0
+    w_box_iou: float = 0.0
     extra: tuple[str, ...] = ()
     extra_weights: tuple[float, ...] = ()
 
@@ -165,6 +169,25 @@ def threshold_scale(image_sizes: jax.Array | None, cfg: RewardConfig) -> jax.Arr
     return (jnp.max(jnp.asarray(image_sizes, jnp.float32), axis=-1) / cfg.threshold_size)[:, None, None]
 
 
+def _box_overlap(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig) -> tuple[jax.Array, jax.Array]:
+    """[B, K, K] intersection and union areas of each (predicted box, true box) pair."""
+    pred, true = parsed.boxes[:, :, None, :], targets.boxes[:, None, :, :]
+    one = 1.0 if cfg.iou_plus_one else 0.0
+    lo, hi = jnp.maximum(pred[..., :2], true[..., :2]), jnp.minimum(pred[..., 2:], true[..., 2:])
+    inter = jnp.prod(jnp.maximum(hi - lo + one, 0.0), axis=-1)
+    area_pred = jnp.prod(pred[..., 2:] - pred[..., :2] + one, axis=-1)
+    area_true = jnp.prod(true[..., 2:] - true[..., :2] + one, axis=-1)
+    return inter, area_pred + area_true - inter
+
+
+def box_iou_matrix(parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig) -> jax.Array:
+    """[B, K, K] box IoU of each (predicted item, true item) pair, 0 off the valid block and where
+    the boxes do not overlap."""
+    inter, union = _box_overlap(parsed, targets, cfg)
+    iou = jnp.where(inter > 0, inter / jnp.where(union > 0, union, 1.0), 0.0)
+    return jnp.where(parsed.coords_ok[:, :, None] & targets.valid[:, None, :], iou, 0.0)
+
+
 def criteria_matrix(
     parsed: ParsedResponses, targets: TargetArrays, cfg: RewardConfig, image_sizes: jax.Array | None = None
 ) -> jax.Array:
@@ -172,12 +195,7 @@ def criteria_matrix(
 
     ``image_sizes`` [B, 2] scale the pixel thresholds when ``cfg.threshold_size`` is set."""
     pred, true = parsed.boxes[:, :, None, :], targets.boxes[:, None, :, :]
-    one = 1.0 if cfg.iou_plus_one else 0.0
-    lo, hi = jnp.maximum(pred[..., :2], true[..., :2]), jnp.minimum(pred[..., 2:], true[..., 2:])
-    inter = jnp.prod(jnp.maximum(hi - lo + one, 0.0), axis=-1)
-    area_pred = jnp.prod(pred[..., 2:] - pred[..., :2] + one, axis=-1)
-    area_true = jnp.prod(true[..., 2:] - true[..., :2] + one, axis=-1)
-    union = area_pred + area_true - inter
+    inter, union = _box_overlap(parsed, targets, cfg)
     # inter / union > t without the division. Overlap implies both boxes have positive sides, so
     # the union is positive wherever the ratio can pass; NaN fails every comparison.
     iou_ok = (union > 0) & (inter > cfg.iou_threshold * union)
@@ -232,7 +250,9 @@ def reward_components(
     """Every component and the weighted ``total``, each [B] float32 (jit with ``cfg`` static).
 
     ``affordance`` (0..2) adds ``1 / max(N, K)`` for each matched pair whose ``aff_methods``, and
-    again whose ``aff_parts``, equal the true item's (our extension; weight 0 in both presets).
+    again whose ``aff_parts``, equal the true item's; ``box_iou`` (0..1) is the matched pairs' box
+    IoU over max(N, K), a dense term beside the accuracy's thresholds (both our extensions,
+    weight 0 in both presets).
     """
     col_of_row, met, scale = _matching(parsed, targets, cfg, image_sizes)
     same = []
@@ -246,6 +266,7 @@ def reward_components(
         "accuracy": _matched_sum(met, col_of_row) * scale,
         "non_repeat": non_repeat_reward(parsed, cfg),
         "affordance": _matched_sum(same[0] + same[1], col_of_row) * scale,
+        "box_iou": _matched_sum(box_iou_matrix(parsed, targets, cfg), col_of_row) * scale,
     }
     out["total"] = sum(getattr(cfg, f"w_{name}") * out[name] for name in COMPONENTS)
     return out

@@ -57,6 +57,7 @@ def test_vr_perfect_answer_scores_seven():
         "accuracy": 3.0,
         "non_repeat": 1.0,
         "affordance": 0.0,
+        "box_iou": 1.0,
         "total": 7.0,
     }
 
@@ -275,6 +276,21 @@ def test_matches_reference_on_random_answers(answer, outside, reasoning):
 
 
 # ------------------------------------------------------------------------------------------
+def test_the_box_iou_term_pays_every_pixel_the_thresholds_pay_in_steps():
+    gts = [truth([0, 0, 100, 100], [50, 50]), truth([200, 200, 300, 300], [250, 250])]
+    near = [paper_item([200, 200, 300, 350], [250, 250]), paper_item([0, 0, 100, 120], [50, 50])]
+    nearer = [paper_item([200, 200, 300, 320], [250, 250]), paper_item([0, 0, 100, 110], [50, 50])]
+    a, b = one(respond(near), gts, PAPER), one(respond(nearer), gts, PAPER)
+    assert a["accuracy"] == b["accuracy"]  # both pass the IoU and point criteria, fail the L1 one
+    # matched as the accuracy matches them: IoU 100/150 and 100/120, then 100/120 and 100/110, over max(N, K) = 2
+    assert a["box_iou"] == pytest.approx((100 / 150 + 100 / 120) / 2, rel=1e-5)
+    assert b["box_iou"] == pytest.approx((100 / 120 + 100 / 110) / 2, rel=1e-5) and b["box_iou"] > a["box_iou"]
+    assert a["total"] == b["total"]  # weight 0 in the presets
+    weighted = dataclasses.replace(PAPER, w_box_iou=2.0)
+    assert one(respond(nearer), gts, weighted)["total"] == pytest.approx(b["total"] + 2 * b["box_iou"], rel=1e-6)
+    assert one(respond([paper_item([500, 500, 600, 600], [550, 550])]), gts, PAPER)["box_iou"] == 0.0
+
+
 # Ranges, shapes and the entry point.
 
 RANGES = {
@@ -283,13 +299,14 @@ RANGES = {
     "accuracy": (0, 3),
     "non_repeat": (0, 1),
     "affordance": (0, 2),
+    "box_iou": (0, 1),
 }
 
 
 @settings(max_examples=150, deadline=None)
 @given(st.lists(st.text(max_size=300), min_size=1, max_size=3), st.sampled_from(["paper", "visionreasoner"]))
 def test_arbitrary_text_never_raises_and_stays_in_range(texts, name):
-    cfg = dataclasses.replace(RewardConfig.preset(name), w_affordance=1.0)
+    cfg = dataclasses.replace(RewardConfig.preset(name), w_affordance=1.0, w_box_iou=1.0)
     targets = [[truth([0, 0, 10, 10], [5, 5])]] * len(texts)
     out = score(texts, targets, [SIZE] * len(texts), cfg)
     for key, (lo, hi) in RANGES.items():
