@@ -69,8 +69,8 @@ class Qwen2_5_VLConfig:
     """The whole model; ``dtype`` is the compute dtype, ``param_dtype`` the stored weights' dtype
     (any spelling of a dtype is normalised to its name, e.g. ``jnp.bfloat16`` -> ``"bfloat16"``).
 
-    ``remat`` recomputes each decoder layer's activations in the backward pass (gradient
-    checkpointing) instead of keeping them: less memory for training, same numbers.
+    ``remat`` recomputes each decoder layer's and vision block's activations in the backward pass
+    (gradient checkpointing) instead of keeping them: less memory for training, same numbers.
     ``scan_layers`` runs the stacked decoder layers and vision blocks as one loop each (one layer
     in the compiled program); off, the loop is unrolled (the same parameters and numbers, a layer
     body per layer: longer compiles).

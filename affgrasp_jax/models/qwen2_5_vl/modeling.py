@@ -125,7 +125,7 @@ class Qwen2_5_VLForConditionalGeneration(nnx.Module, Pretrained):
         self.config = config
         dtype, param_dtype = jnp.dtype(config.dtype), jnp.dtype(config.param_dtype)
         self.visual = VisionTransformer(
-            config.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs, scan=config.scan_layers
+            config.vision, dtype=dtype, param_dtype=param_dtype, rngs=rngs, remat=config.remat, scan=config.scan_layers
         )
         self.model = TextModel(
             config.text, dtype=dtype, param_dtype=param_dtype, rngs=rngs, remat=config.remat, scan=config.scan_layers

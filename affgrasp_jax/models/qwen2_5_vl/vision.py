@@ -169,9 +169,11 @@ class PatchEmbed(nnx.Module):
 class VisionTransformer(nnx.Module):
     """Maps packed ``pixel_values`` (N, C*T*P*P) to merged image tokens (N / merge^2, out_hidden_size)."""
 
-    def __init__(self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, scan: bool = True) -> None:
+    def __init__(
+        self, cfg: VisionConfig, *, dtype, param_dtype, rngs: nnx.Rngs, remat: bool = False, scan: bool = True
+    ) -> None:
         self.cfg = cfg
-        self.scan = scan
+        self.remat, self.scan = remat, scan
         self.patch_embed = PatchEmbed(cfg, dtype=dtype, param_dtype=param_dtype, rngs=rngs)
         self.blocks = stacked.stack(
             lambda r: VisionBlock(cfg, dtype=dtype, param_dtype=param_dtype, rngs=r), cfg.depth, rngs
@@ -201,7 +203,7 @@ class VisionTransformer(nnx.Module):
 
             return block(x, cos, sin, attend), None
 
-        x, _ = stacked.scan(self.blocks, body, x, jnp.asarray(full), unroll=not self.scan)
+        x, _ = stacked.scan(self.blocks, body, x, jnp.asarray(full), remat=self.remat, unroll=not self.scan)
         return self.merger(x)[layout.restore]
 
 
