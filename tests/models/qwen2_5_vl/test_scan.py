@@ -132,3 +132,25 @@ def test_the_forward_is_the_same(batch):
             logits[scan] = np.asarray(jax.jit(run)(state))
     assert np.abs(logits[True]).max() > 1e-3
     np.testing.assert_allclose(logits[True], logits[False], atol=1e-6, rtol=0)
+
+
+def test_remat_recomputes_the_vision_blocks_with_the_same_gradient(batch):
+    ids, mask, pixels, grids = batch
+    layout = prepare_inputs(CONFIG, ids, mask, grids)["vision_layout"]
+    grads = {}
+    for remat in (False, True):
+        graphdef, state = nnx.split(
+            Qwen2_5_VLForConditionalGeneration(dataclasses.replace(CONFIG, remat=remat), rngs=nnx.Rngs(0))
+        )
+
+        def loss(state, graphdef=graphdef):
+            return jnp.sum(jnp.sin(nnx.merge(graphdef, state).get_image_features(jnp.asarray(pixels), layout)))
+
+        assert ("remat" in str(jax.make_jaxpr(loss)(state))) == remat  # the blocks run under jax.checkpoint
+        with jax.default_matmul_precision("highest"):
+            grads[remat] = nnx.to_flat_state(jax.jit(jax.grad(loss))(state)["visual"]["blocks"])
+    assert max(float(jnp.abs(v.get_value()).max()) for _, v in grads[False]) > 1e-3
+    for (path, plain), (_, recomputed) in zip(grads[False], grads[True]):
+        np.testing.assert_allclose(
+            np.asarray(plain.get_value()), np.asarray(recomputed.get_value()), atol=1e-6, err_msg=str(path)
+        )
