@@ -180,6 +180,7 @@ class TemplateBackend:
     completion budgets."""
 
     name = "template"
+    style: TemplateStyle = "full"
 
     def __init__(self, style: TemplateStyle = "full") -> None:
         self.style = style

@@ -97,8 +97,8 @@ def sample_step(
     never drawn (nor picked greedily); the log-probs stay those of the full distribution.
 
     With ``vocab_axes`` (inside ``shard_map`` over those mesh axes) ``logits`` are shard i's
-    columns ``[i * V_local, (i + 1) * V_local)``: the greedy token is the first shard's best of
-    the shards' best, a sample first picks a shard by its total weight at the row's one uniform
+    columns ``[i * V_local, (i + 1) * V_local)``: the greedy token is the lowest index that holds
+    the row's maximum, a sample first picks a shard by its total weight at the row's one uniform
     draw and then the token inside it, and the returned tokens and log-probs are every shard's.
     Top-k / top-p truncation needs the whole row and is refused there.
     """
@@ -126,10 +126,12 @@ def sample_step(
     if cfg.greedy:
         masked = logits.at[:, local].set(-jnp.inf, mode="drop") if suppressed else logits
         best = jnp.argmax(masked, axis=-1)
-        values = gathered(jnp.take_along_axis(masked, best[:, None], axis=-1)[:, 0])
-        # ties go to the first shard, as argmax over the whole row gives the lowest index
-        owner = jnp.argmax(values, axis=-1)
-        tokens = jnp.take_along_axis(gathered(best + offset), owner[:, None], axis=-1)[:, 0]
+        tokens = best
+        if vocab_axes:
+            # the lowest index holding the row's maximum, as argmax over the whole row picks
+            value = jnp.take_along_axis(masked, best[:, None], axis=-1)[:, 0]
+            holds = value == jax.lax.pmax(value, vocab_axes)
+            tokens = jax.lax.pmin(jnp.where(holds, best + offset, np.iinfo(np.int32).max), vocab_axes)
     else:
         if cfg.top_k or cfg.top_p < 1:
             weights = jnp.exp(truncate_logits(scaled, cfg.top_k, cfg.top_p) - top)
