@@ -79,7 +79,8 @@ LOGICAL_AXES = frozenset(
 )
 
 
-def _axes(axes: MeshAxes) -> tuple[str, ...]:
+def mesh_axes(axes: MeshAxes) -> tuple[str, ...]:
+    """A rule's or a ``PartitionSpec`` entry's mesh axes as a tuple (``None``: none; a name: one)."""
     return () if axes is None else (axes,) if isinstance(axes, str) else tuple(axes)
 
 
@@ -102,7 +103,7 @@ TRAINING: LogicalRules = MappingProxyType(
 )
 
 ROLLOUT: LogicalRules = MappingProxyType(
-    {name: tuple(a for a in _axes(axes) if a != "fsdp") for name, axes in TRAINING.items() if axes != "fsdp"}
+    {name: tuple(a for a in mesh_axes(axes) if a != "fsdp") for name, axes in TRAINING.items() if axes != "fsdp"}
     | {"batch": ("data", "fsdp"), "vocab": ("data", "fsdp", "tensor")}
 )
 
@@ -144,7 +145,7 @@ def pin(x: jax.Array, *names: str | None) -> jax.Array:
         return x
     spec = logical_spec(names, x.shape, mesh, ACTIVATIONS)
     for name, axes in zip(names, spec):
-        wanted = _axes(ACTIVATIONS.get(name) if name else None)
+        wanted = mesh_axes(ACTIVATIONS.get(name) if name else None)
         if axes is None and int(np.prod([mesh.shape[a] for a in wanted])) > 1:
             # a dimension too small for its mesh axes (2 prompts on 16 chips): forcing it whole
             # would make every chip compute all of it, so the partitioner keeps its own choice
@@ -186,7 +187,7 @@ def logical_spec(
     spec: list[MeshAxes] = [None] * len(shape)
     for i in sorted(range(len(shape)), key=lambda i: -shape[i]):  # largest first, the first of equals first
         name, dim = names[i], shape[i]
-        axes = tuple(a for a in _axes(rules.get(name) if name else None) if a not in used)
+        axes = tuple(a for a in mesh_axes(rules.get(name) if name else None) if a not in used)
         size = int(np.prod([mesh.shape[a] for a in axes])) if axes else 1
         if dim % size:
             if strict:

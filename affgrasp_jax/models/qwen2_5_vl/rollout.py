@@ -32,7 +32,7 @@ from jax.sharding import PartitionSpec as P
 
 from affgrasp_jax.config import ConfigError, register_preset
 from affgrasp_jax.models import stacked
-from affgrasp_jax.parallel.logical import TRAINING, LogicalRules, logical_spec, named, rows
+from affgrasp_jax.parallel.logical import TRAINING, LogicalRules, logical_spec, mesh_axes, named, rows
 
 from .config import END_OF_TEXT, IM_END, Qwen2_5_VLConfig
 from .modeling import forward, prepare_inputs
@@ -233,7 +233,7 @@ class RolloutEngine:
         if self.mesh is None or cfg.top_k or cfg.top_p < 1:
             return draw(logits, keys, step)
         spec = logical_spec(("batch", "vocab"), logits.shape, self.mesh, self.rules)
-        vocab_axes = (spec[1],) if isinstance(spec[1], str) else tuple(spec[1] or ())
+        vocab_axes = mesh_axes(spec[1])
         if int(np.prod([self.mesh.shape[a] for a in vocab_axes])) == 1:
             return draw(logits, keys, step)
         per_row = P(spec[0])
