@@ -10,6 +10,7 @@ from affgrasp_jax.config import ConfigError, register_preset
 from affgrasp_jax.data.config import DataConfig
 
 BackendName = Literal["template", "endpoint", "qwen"]
+TemplateStyle = Literal["full", "brief"]  # how the template backend words its reasoning
 
 
 @dataclasses.dataclass(frozen=True)
@@ -79,7 +80,7 @@ class CotConfig:
 
     data: DataConfig = dataclasses.field(default_factory=lambda: DataConfig(subset="synth_reasoning_train"))
     backend: BackendName = "template"
-    template_style: Literal["full", "brief"] = "full"
+    template_style: TemplateStyle = "full"
     endpoint: EndpointConfig = dataclasses.field(default_factory=EndpointConfig)
     qwen: QwenBackendConfig = dataclasses.field(default_factory=QwenBackendConfig)
     rule_examples: int = 8

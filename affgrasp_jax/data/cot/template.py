@@ -13,13 +13,12 @@ from __future__ import annotations
 
 import json
 import zlib
-from typing import Any, Literal, Sequence
+from typing import Any, Sequence
 
 from affgrasp_jax.data.cot.backends import Request
+from affgrasp_jax.data.cot.config import TemplateStyle
 from affgrasp_jax.data.cot.facts import Facts
 from affgrasp_jax.rl.parsing import answer_content, think_content, thinking_format_ok
-
-TemplateStyle = Literal["full", "brief"]
 
 RULES = (
     "Step 1: read the instruction for the action it needs and the goal behind it, then list the objects on the "
