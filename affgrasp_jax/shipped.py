@@ -24,16 +24,19 @@ T = TypeVar("T")
 
 SHIPPED: dict[str, str] = {
     "qwen-stage1": "Qwen2.5-VL (demo preset) after stage 1 of the SFT curriculum (one upright object per scene)",
-    "qwen-stage2": "qwen-stage1 after stage 2 of the SFT curriculum (full scenes)",
-    "qwen-sft": "qwen-stage2 after stage 3 of the cold-start SFT (full scenes and reasoning questions), "
-    "on template reasoning",
-    "qwen-grpo": "qwen-sft after GRPO with the paper's rewards",
+    "qwen-stage2": "qwen-stage1 after stage 2 (full scenes, plain instructions): the stand-in for a pretrained "
+    "Qwen2.5-VL, the ablation's base",
+    "qwen-sft": "qwen-stage2 after SFT on the cold-start set, answers only (the ablation's SFT row)",
+    "qwen-cot-sft": "qwen-stage2 after SFT on the cold-start set with brief CoT (the CoT cold start)",
+    "qwen-cot-sft-sft": "qwen-cot-sft after SFT on the RL set's true answers (the SFT control)",
+    "qwen-grpo": "qwen-cot-sft after GRPO on the RL set with the paper's rewards",
     "sam2-base": "SAM 2 (demo preset) trained on whole-object masks: the stand-in for a pretrained SAM 2",
     "sam2": "sam2-base after fine-tuning on the affordance part masks (stage 3)",
 }
 
-# How the shipped Qwen2.5-VL was asked during its training: a 112 px square and a short user turn.
-SHIPPED_SEGMENT = SegmentConfig(input_size=112, max_new_tokens=128, prompt_template=SHORT_TEMPLATE, batch_size=16)
+# How the shipped Qwen2.5-VL was asked during its training: a 112 px square and a short user turn;
+# a brief reasoning and its answer take up to about 220 tokens.
+SHIPPED_SEGMENT = SegmentConfig(input_size=112, max_new_tokens=256, prompt_template=SHORT_TEMPLATE, batch_size=16)
 
 
 def shipped_folder(name: str) -> Path:

@@ -6,6 +6,7 @@ import dataclasses
 import json
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from affgrasp_jax import config as C
@@ -13,7 +14,8 @@ from affgrasp_jax import shipped
 from affgrasp_jax.cli import main
 from affgrasp_jax.data.config import SynthConfig
 from affgrasp_jax.demo import DemoConfig, run_demo
-from affgrasp_jax.demo.summary import ABLATION, MODEL_ROWS, stage_notes
+from affgrasp_jax.demo.config import SHIPPED_STAGES, StageFolders
+from affgrasp_jax.demo.summary import ABLATION, COMPARISONS, MODEL_ROWS, ablation_table, stage_notes
 from affgrasp_jax.shipped import SHIPPED_SEGMENT
 from affgrasp_jax.train.grpo import GrpoTrainConfig
 from affgrasp_jax.train.sft import SftTrainConfig
@@ -45,10 +47,7 @@ def tiny_demo(tmp_path_factory) -> tuple[DemoConfig, Path, dict]:
     sam = str(write_tiny_sam(root / "sam"))
     cfg = dataclasses.replace(
         C.preset(DemoConfig, "quick"),
-        sft_model=sft,
-        grpo_model=grpo,
-        sam_base=sam,
-        sam=sam,
+        models=StageFolders(base=sft, sft=sft, cot_sft=sft, control=sft, grpo=grpo, sam_base=sam, sam=sam),
         synth=SynthConfig(
             seed=1,
             width=112,
@@ -76,9 +75,7 @@ def test_every_stage_reports_and_the_folder_holds_its_outputs(tiny_demo):
     cfg, out, report = tiny_demo
     assert [line[:5] for line in report["lines"] if line.startswith("[")] == [f"[{i}/5]" for i in range(1, 6)]
     assert set(report["seconds"]) == {"data", "models", "ablation", "grasp", "summary"}
-    assert report["models"]["sft"] == cfg.sft_model and report["models"]["sam"] == cfg.sam
-    base = json.loads((out / "models" / "base" / "config.json").read_text())
-    assert base == json.loads((Path(cfg.sft_model) / "config.json").read_text())  # the SFT model's architecture
+    assert {stage: report["models"][stage] for stage in SHIPPED_STAGES} == dataclasses.asdict(cfg.models)
     check = report["models"]["runs"]["grpo_check"]
     assert check["step"] == 1 and not check["stopped"]
     assert (out / "grpo_check" / "metrics.jsonl").is_file()
@@ -126,58 +123,101 @@ def test_the_summary_is_the_table_the_report_holds(tiny_demo):
     text = (out / "summary.md").read_text()
     for name in report["ablation"]:
         assert f"| {name} |" in text
+    assert "reasoning mean gIoU [95%]" in text and "bootstrap intervals over scenes" in text
     for masks in ("predicted", "true"):
         assert f"| {masks} | paper |" in text and f"| {masks} | affordancenet |" in text
     assert "no gain" in text  # random models: no stage helps, and the summary says so
 
 
-def test_stage_notes_say_why_a_stage_did_not_help():
+def test_every_row_and_every_comparison_has_its_bootstrap_interval(tiny_demo):
+    _, _, report = tiny_demo
+    intervals = report["intervals"]
+    assert intervals["groups"] == {"all": list(SUBSETS), "reasoning": ["synth_easy", "synth_hard"]}
+    assert list(intervals["rows"]) == [name for name, *_ in ABLATION]
+    assert [(d["after"], d["before"]) for d in intervals["differences"]] == list(COMPARISONS)
+    figures = [f for row in intervals["rows"].values() for f in row.values()]
+    figures += [d[g] for d in intervals["differences"] for g in intervals["groups"]]
+    assert all(low <= estimate <= high for estimate, low, high in figures)
+    # nothing parses: every model row scores 0 on every scene, and so do their differences
+    assert all(intervals["rows"][name]["all"] == [0.0, 0.0, 0.0] for name in MODEL_ROWS)
+    floor = intervals["rows"]["object box (floor)"]["all"]
+    assert floor[0] == pytest.approx(np.mean([report["ablation"]["object box (floor)"][s]["giou"] for s in SUBSETS]))
+
+
+def test_the_table_and_the_notes_carry_the_intervals():
     def row(giou, failures):
         return {"s": {"count": 10, "giou": giou, "ciou": giou, "parse_failures": failures}}
 
-    ablation = {name: row(0.2, 0) for name, *_ in ABLATION}
-    ablation |= {
-        MODEL_ROWS[0]: row(0.0, 10),
-        MODEL_ROWS[1]: row(0.3, 2),
-        MODEL_ROWS[2]: row(0.25, 5),
-        MODEL_ROWS[3]: row(0.25, 5),
+    giou = {"Qwen2.5-VL + SAM 2": 0.0, "SFT": 0.3, "CoT-SFT": 0.25, "CoT-SFT + SFT": 0.4, "CoT-SFT + GRPO": 0.4}
+    giou["CoT-SFT + GRPO + SAM 2 training"] = 0.45
+    failures = {"Qwen2.5-VL + SAM 2": 10, "SFT": 2, "CoT-SFT": 5}
+    ablation = {name: row(giou.get(name, 0.2), failures.get(name, 0)) for name, *_ in ABLATION}
+    intervals = {
+        "level": 0.9,
+        "groups": {"all": ["s"], "reasoning": ["s"]},
+        "rows": {name: {"all": [0.2, 0.1, 0.3], "reasoning": [0.25, 0.15, 0.35]} for name in ablation},
+        "differences": [
+            {"after": a, "before": b, "all": [0.087, 0.061, 0.116], "reasoning": [-0.01, -0.02, 0.005]}
+            for a, b in COMPARISONS
+        ],
     }
-    notes = stage_notes(ablation)
-    assert notes[0].startswith(f"- {MODEL_ROWS[1]}: mean gIoU 0.000 -> 0.300") and "no gain" not in notes[0]
-    assert "fewer answers parse" in notes[1]
-    assert "parse as often" in notes[2]
-    assert notes[-1] == "- The last row is above the better floor (0.250 against 0.200)."
+    table = ablation_table(ablation, ("s",), intervals)
+    assert table[0] == "| row | s gIoU / cIoU | reasoning mean gIoU [90%] | mean gIoU [90%] | answers parsed |"
+    assert table[2] == "| mean box (floor) | 0.200 / 0.200 | 0.250 [0.150, 0.350] | 0.200 [0.100, 0.300] | - |"
+    assert all(line.count("|") == table[0].count("|") for line in table)
+    notes = stage_notes(ablation, intervals)
+    assert notes[0] == (
+        "- SFT against Qwen2.5-VL + SAM 2: mean gIoU 0.000 -> 0.300 (+0.087 [+0.061, +0.116]), "
+        "reasoning subsets -0.010 [-0.020, +0.005], answers parsed 0% -> 80%."
+    )
+    assert "fewer answers parse" in notes[1]  # CoT-SFT against SFT
+    assert notes[4].startswith("- CoT-SFT + GRPO against CoT-SFT + SFT: mean gIoU 0.400 -> 0.400")
+    assert "parse as often" in notes[4]
+    assert notes[-1] == "- The last row is above the better floor (0.450 against 0.200)."
+    assert stage_notes(ablation)[0].startswith("- SFT against Qwen2.5-VL + SAM 2: mean gIoU 0.000 -> 0.300, answers")
 
 
-def test_a_retrained_sft_is_the_curriculum_s_last_stage_on_the_demo_scenes(tmp_path):
-    """``retrain`` sft starts from ``sft_start`` (the shipped stage-2 model when empty) and trains on
-    the demo's own scenes and reasoning questions; the ablation's SFT row is that run's export."""
+def test_retrained_stages_train_from_their_starts_on_their_sets(tmp_path):
+    """``retrain`` cot_sft trains from the base on the cold-start set with its brief CoT; the
+    control trains from that export on the demo's own scenes with theirs; the rows use the exports."""
     start = write_synthetic_qwen(tmp_path / "stage2", 1, seed=3)
     sam = str(write_tiny_sam(tmp_path / "sam"))
+    tiny_sft = dataclasses.replace(
+        C.preset(SftTrainConfig, "tiny"),
+        steps=3,
+        segment=SHIPPED_SEGMENT,
+        train_subset=C.preset(SftTrainConfig, "demo-cot").train_subset,
+        eval_subset="",  # the cold-start set holds no held-out subset
+        eval_every=0,
+    )
     cfg = dataclasses.replace(
         C.preset(DemoConfig, "quick"),
-        retrain=("sft",),
-        sft_start=start,
-        grpo_model=start,
-        sam_base=sam,
-        sam=sam,
+        retrain=("control", "cot_sft"),  # run in the stages' order, whatever the order named
+        models=StageFolders(base=start, sft=start, grpo=start, sam_base=sam, sam=sam),
         synth=SynthConfig(
             seed=1,
             width=112,
             height=112,
-            train=8,
+            train=6,
             reasoning_train=2,
-            val_seen=2,
-            val_novel=1,
-            reasoning_easy=1,
-            reasoning_hard=1,
+            val_seen=1,
+            val_novel=0,
+            reasoning_easy=0,
+            reasoning_hard=0,
         ),
-        sft=dataclasses.replace(
-            C.preset(SftTrainConfig, "tiny"),
-            steps=3,
-            segment=SHIPPED_SEGMENT,
-            train_subset=C.preset(SftTrainConfig, "demo-stage3").train_subset,
+        cold=SynthConfig(
+            seed=3,
+            width=112,
+            height=112,
+            train=3,
+            reasoning_train=1,
+            val_seen=0,
+            val_novel=0,
+            reasoning_easy=0,
+            reasoning_hard=0,
         ),
+        cot_sft=tiny_sft,
+        control=tiny_sft,
         segment=dataclasses.replace(SHIPPED_SEGMENT, max_new_tokens=4, batch_size=2),
         grpo_check_steps=0,
         eval_limit=1,
@@ -186,18 +226,26 @@ def test_a_retrained_sft_is_the_curriculum_s_last_stage_on_the_demo_scenes(tmp_p
     )
     lines: list[str] = []
     report = run_demo(cfg, tmp_path / "out", log=lines.append)
-    run, sft = report["models"]["runs"]["sft"], report["models"]["sft"]
-    assert run["step"] == 3 and run["train_samples"] == cfg.synth.train + cfg.synth.reasoning_train  # the demo's
-    assert sft == str(tmp_path / "out" / "sft" / "model")
+    models, runs = report["models"], report["models"]["runs"]
+    out = tmp_path / "out"
+    assert models["cot_sft"] == str(out / "cot_sft" / "model") and models["control"] == str(out / "control" / "model")
+    assert runs["cot_sft"]["train_samples"] == 4 and runs["control"]["train_samples"] == 8  # every sample has CoT
+    cot = [json.loads(line) for line in (out / "cot" / "cold" / "cot.jsonl").read_text().splitlines()]
+    assert len(cot) == 4 and {r["subset"] for r in cot} == {"synth_train", "synth_reasoning_train"}
+    assert len((out / "cot" / "data" / "cot.jsonl").read_text().splitlines()) == 8
     # the start's one-layer architecture, not the SFT preset's random model
-    assert json.loads((Path(sft) / "config.json").read_text()) == json.loads((Path(start) / "config.json").read_text())
-    assert any(line.strip().startswith(f"SFT from {start}") for line in lines)
+    exported = json.loads((Path(models["control"]) / "config.json").read_text())
+    assert exported == json.loads((Path(start) / "config.json").read_text())
+    assert [line.split(":")[0].strip() for line in lines if line.startswith("      ")] == [
+        f"cot_sft from {start}",
+        f"control from {models['cot_sft']}",
+    ]
 
 
 def test_a_stage_with_no_folder_is_named_before_any_work(tmp_path, monkeypatch, capsys):
     monkeypatch.setattr(shipped, "CHECKPOINTS", tmp_path / "none")
-    assert main(["demo", "--quick", "--out", str(tmp_path / "out"), "sft_model=/my/sft"]) == 2
-    assert "the shipped checkpoint qwen-grpo is missing" in capsys.readouterr().err
+    assert main(["demo", "--quick", "--out", str(tmp_path / "out"), "models.base=/my/base"]) == 2
+    assert "the shipped checkpoint qwen-sft is missing" in capsys.readouterr().err
     assert not (tmp_path / "out" / "data").exists()
 
 
@@ -205,4 +253,4 @@ def test_cli_flags_and_bad_configs_are_one_line(tmp_path, capsys):
     assert main(["demo", "--quick", "--preset", "long", "--out", str(tmp_path)]) == 2
     assert "--quick is the quick preset" in capsys.readouterr().err
     assert main(["demo", "--out", str(tmp_path), "retrain=[sft,rl]"]) == 2
-    assert "retrain[1]: 'rl' is not one of 'sft', 'grpo', 'sam'" in capsys.readouterr().err
+    assert "retrain[1]: 'rl' is not one of 'sft', 'cot_sft', 'control', 'grpo', 'sam'" in capsys.readouterr().err

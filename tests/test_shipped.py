@@ -29,7 +29,7 @@ def test_a_missing_or_unknown_shipped_checkpoint_is_named(tmp_path, monkeypatch)
     with pytest.raises(CheckpointError, match="the shipped checkpoint qwen-grpo is missing"):
         shipped.shipped_folder("qwen-grpo")
     with pytest.raises(
-        CheckpointError, match="no shipped checkpoint 'qwen'; shipped: qwen-stage1, qwen-stage2, qwen-sft, qwen-grpo"
+        CheckpointError, match="no shipped checkpoint 'qwen'; shipped: qwen-stage1, qwen-stage2, qwen-sft, qwen-cot-sft"
     ):
         shipped.shipped_folder("qwen")
 

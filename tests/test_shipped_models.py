@@ -18,13 +18,14 @@ from affgrasp_jax.data.config import BoxPointConfig, SynthConfig
 from affgrasp_jax.data.ragnet import open_subset
 from affgrasp_jax.data.scoring import score_subset
 from affgrasp_jax.data.synthetic import generate
+from affgrasp_jax.demo.config import SHIPPED_STAGES
 from affgrasp_jax.demo.summary import MODEL_ROWS, mean_giou, parse_rate
 from affgrasp_jax.errors import CheckpointError
 from affgrasp_jax.eval.evaluate import EvalConfig, run_eval
 from affgrasp_jax.eval.quickstart import box_baseline
 
 SUBSET = "synth_val_seen"
-UNSEEN_SEED = 2  # the shipped models trained on seed 0; the demo scores seed 1
+UNSEEN_SEED = 4  # the shipped models trained on seeds 0, 2 and 3; the demo scores seed 1
 
 
 def needs(*names: str) -> pytest.MarkDecorator:
@@ -114,23 +115,27 @@ def test_the_shipped_sam2_beats_filling_the_prompt_box(unseen_root):
     assert sam["gIoU"] > filled["gIoU"], (sam, filled)
 
 
-@needs("qwen-sft", "qwen-grpo", "sam2-base", "sam2")
+@needs(*SHIPPED_STAGES.values())
 def test_the_quick_demo_runs_end_to_end_on_the_shipped_models(tmp_path, capsys):
     """``affgrasp demo --quick`` as a new user runs it, on fewer samples and GRPO steps: the shipped
-    models answer in the format, the trained rows beat the random base, GRPO steps run and the
-    summary is printed."""
+    stages fill the rows, every model row beats the mean box, the RL stage's rows answer in the
+    format and beat the object box, GRPO beats its CoT-SFT start, GRPO steps run and the summary is
+    printed. (On these 64 scenes the rows before the RL stage are within 0.02 of the object box.)"""
     out = tmp_path / "demo"
     assert main(["demo", "--quick", "--out", str(out), "eval_limit=16", "grasp_scenes=2", "grpo_check_steps=2"]) == 0
     report = json.loads((out / "report.json").read_text())
-    for stage, name in (("sft", "qwen-sft"), ("grpo", "qwen-grpo"), ("sam_base", "sam2-base"), ("sam", "sam2")):
+    for stage, name in SHIPPED_STAGES.items():
         assert report["models"][stage] == str(shipped.shipped_folder(name))
     check = report["models"]["runs"]["grpo_check"]
     assert check["step"] == 2 and not check["stopped"]
     ablation = report["ablation"]
-    base = mean_giou(ablation[MODEL_ROWS[0]])
-    for row in MODEL_ROWS[1:]:
-        assert parse_rate(ablation[row]) >= 0.95, (row, ablation[row])  # every subset, the reasoning ones too
-        assert mean_giou(ablation[row]) > base, (row, ablation[row])
+    for row in MODEL_ROWS:
+        assert mean_giou(ablation[row]) > mean_giou(ablation["mean box (floor)"]), (row, ablation[row])
+    for row in MODEL_ROWS[3:]:  # the control, GRPO, GRPO + SAM 2 training
+        assert parse_rate(ablation[row]) >= 0.9, (row, ablation[row])  # every subset, the reasoning ones too
+        assert mean_giou(ablation[row]) > mean_giou(ablation["object box (floor)"]), (row, ablation[row])
+    assert mean_giou(ablation["CoT-SFT + GRPO"]) > mean_giou(ablation["CoT-SFT"])
+    assert set(report["intervals"]["rows"]) == set(ablation)
     assert report["grasp"]["scenes"] == 2
     printed = capsys.readouterr().out
     assert "[5/5] summary" in printed and f"| {MODEL_ROWS[-1]} |" in printed

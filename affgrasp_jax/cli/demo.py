@@ -9,10 +9,10 @@ from affgrasp_jax import config as C
 from affgrasp_jax.cli.common import FORMATTER, add_config_args, resolve
 
 EXAMPLES = """examples:
-  affgrasp demo --quick                 # the shipped models, a few GRPO steps: about 2 minutes on 2 cores
-  affgrasp demo                         # GRPO and the SAM 2 part stage retrained from the shipped models
-  affgrasp demo --long                  # SFT's last stage retrained from the shipped stage-2 model too
-  affgrasp demo --quick --out /tmp/demo grasp_scenes=4 eval_limit=8"""
+  affgrasp demo --quick                 # the shipped models, a few GRPO steps
+  affgrasp demo                         # the SFT control, GRPO and SAM 2's part stage retrained
+  affgrasp demo --long                  # every stage retrained from the shipped base, the cold start too
+  affgrasp demo --quick --out /tmp/demo grasp_scenes=4 eval_limit=8 models.grpo=runs/grpo/model"""
 
 
 def add_parser(commands: argparse._SubParsersAction) -> None:
@@ -38,7 +38,7 @@ def add_parser(commands: argparse._SubParsersAction) -> None:
         action="store_const",
         const="long",
         dest="length",
-        help="retrain every stage, SFT's last stage from the shipped stage-2 model too (the long preset)",
+        help="retrain every stage from the shipped base, the cold start too (the long preset)",
     )
     demo.add_argument("--out", type=Path, default=Path("runs/demo"), help="output folder (default: %(default)s)")
     add_config_args(demo, DemoConfig)

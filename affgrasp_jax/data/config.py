@@ -71,6 +71,35 @@ register_preset(SynthConfig, "demo-stage2")(
         reasoning_hard=64,
     )
 )
+# The ablation's split in miniature, as the paper's (3,313 cold-start samples, 39,087 for RL): a
+# cold-start set about 8 % the size of the RL set, instructions and reasoning questions 4 : 1 in
+# both, on seeds of their own (the demo scores seed 1).
+register_preset(SynthConfig, "ablation-cold")(
+    lambda: SynthConfig(
+        seed=3,
+        width=112,
+        height=112,
+        train=320,
+        reasoning_train=80,
+        val_seen=0,
+        val_novel=0,
+        reasoning_easy=0,
+        reasoning_hard=0,
+    )
+)
+register_preset(SynthConfig, "ablation-rl")(
+    lambda: SynthConfig(
+        seed=2,
+        width=112,
+        height=112,
+        train=4096,
+        reasoning_train=1024,
+        val_seen=0,
+        val_novel=0,
+        reasoning_easy=0,
+        reasoning_hard=0,
+    )
+)
 register_preset(SynthConfig, "demo")(
     lambda: SynthConfig(
         seed=1,
@@ -78,10 +107,10 @@ register_preset(SynthConfig, "demo")(
         height=112,
         train=256,
         reasoning_train=64,
-        val_seen=32,
-        val_novel=16,
-        reasoning_easy=16,
-        reasoning_hard=16,
+        val_seen=128,
+        val_novel=128,
+        reasoning_easy=128,
+        reasoning_hard=128,
     )
 )
 

@@ -3,10 +3,12 @@
 Five stages, each a call into the same library the commands use:
 
 1. data: the demo's synthetic dataset (``DemoConfig.synth``, a seed the shipped models never saw);
-2. models: the shipped checkpoints, or the stages of ``retrain`` trained afresh (``train_sft``,
-   ``train_grpo``, ``train_sam``), plus a few GRPO steps from the SFT model when GRPO is not retrained;
+2. models: the shipped checkpoints of the paper's ablation in miniature, or the stages of
+   ``retrain`` trained afresh (``train_sft``, ``train_grpo``, ``train_sam``), plus a few GRPO steps
+   from the CoT-SFT model when GRPO is not retrained;
 3. the ablation: ``run_eval`` of every row (two floors, then the model after each training stage)
-   on the synthetic evaluation subsets, one compiled model per architecture for all rows;
+   on the synthetic evaluation subsets, one compiled model per architecture for all rows, and
+   bootstrap intervals over scenes of each row's mean gIoU and of the differences the paper reads;
 4. grasps: the last row's masks on scenes of ``grasp_subsets``, grasped in the paper's order
    (full-scene candidates, then the mask's 3D IoU) and in AffordanceNet's (the cloud cropped by the
    mask first), judged against the scenes' true geometry (``grasp_judge``: executed in MuJoCo);
@@ -20,11 +22,14 @@ import time
 from pathlib import Path
 from typing import Any, Callable
 
+from affgrasp_jax.data.ragnet import POOL_SEPARATOR
 from affgrasp_jax.data.synthetic import generate
-from affgrasp_jax.demo.config import DemoConfig
+from affgrasp_jax.data.synthetic.writer import META
+from affgrasp_jax.demo.config import SHIPPED_STAGES, STAGES, STARTS, DemoConfig, StageFolders
 from affgrasp_jax.demo.grasps import grasp_rows
-from affgrasp_jax.demo.summary import ABLATION, summary_markdown
+from affgrasp_jax.demo.summary import ABLATION, COMPARISONS, REASONING_SUBSETS, summary_markdown
 from affgrasp_jax.durable import write_atomic, write_json
+from affgrasp_jax.eval.bootstrap import difference_interval, mean_interval, scene_ious
 from affgrasp_jax.eval.evaluate import EvalConfig, run_eval
 from affgrasp_jax.models.qwen2_5_vl.responder import QwenResponder
 from affgrasp_jax.parallel.mesh import local_mesh
@@ -36,23 +41,19 @@ Log = Callable[[str], None]
 
 
 @dataclasses.dataclass(frozen=True)
-class DemoModels:
-    """The checkpoint folders of the ablation's stages, and the reports of the runs that made any."""
+class DemoModels(StageFolders):
+    """The checkpoint folder of every stage of the ablation, and the reports of the runs that made any."""
 
-    base: str
-    sft: str
-    grpo: str
-    sam_base: str
-    sam: str
-    runs: dict[str, Any]
+    runs: dict[str, Any] = dataclasses.field(default_factory=dict)
 
 
 def run_demo(cfg: DemoConfig, out: str | Path, log: Log = print) -> dict[str, Any]:
     """Runs the demo into ``out``; returns its report (also ``out/report.json``; ``out/summary.md``).
 
     ``log`` gets one line per stage. The report holds the dataset summary, the models and their
-    training runs, ``ablation`` {row: {subset: count, giou, ciou, parse_failures}}, ``grasp`` (the
-    success of each candidate order, with the failure reasons) and the seconds of each stage.
+    training runs, ``ablation`` {row: {subset: count, giou, ciou, parse_failures}}, ``intervals``
+    (``ablation_intervals``), ``grasp`` (the success of each candidate order, with the failure
+    reasons) and the seconds of each stage.
     """
     out = Path(out)
     seconds: dict[str, float] = {}
@@ -72,6 +73,7 @@ def run_demo(cfg: DemoConfig, out: str | Path, log: Log = print) -> dict[str, An
     models = demo_models(cfg, out, data, log)
     log(f"[2/5] models: {', '.join(models.runs) or 'the shipped ones'} trained in this run ({lap('models'):.0f} s)")
     ablation = run_ablation(cfg, out, data, models)
+    intervals = ablation_intervals(out / "eval", cfg.subsets, cfg.intervals)
     log(f"[3/5] ablation: {len(ablation)} rows on {', '.join(cfg.subsets)} ({lap('ablation'):.0f} s)")
     last = ABLATION[-1][0]
     grasp = grasp_rows(cfg, data, out / "eval" / _slug(last), out / "views") if cfg.grasp_scenes else {}
@@ -80,6 +82,7 @@ def run_demo(cfg: DemoConfig, out: str | Path, log: Log = print) -> dict[str, An
         "synthetic": synth,
         "models": dataclasses.asdict(models),
         "ablation": ablation,
+        "intervals": intervals,
         "grasp": grasp,
         "seconds": seconds,
     }
@@ -95,90 +98,105 @@ def run_demo(cfg: DemoConfig, out: str | Path, log: Log = print) -> dict[str, An
 
 def check_named_or_shipped(cfg: DemoConfig) -> None:
     """``CheckpointError`` before any work when a stage the run does not retrain has no folder:
-    neither named nor shipped."""
-    needed = {"sft": (cfg.sft_model, "qwen-sft"), "grpo": (cfg.grpo_model, "qwen-grpo"), "sam": (cfg.sam, "sam2")}
-    for stage, (folder, name) in needed.items():
+    neither named nor shipped (a retrained stage's start is one of those, or retrained before it)."""
+    for stage, name in SHIPPED_STAGES.items():
         if stage not in cfg.retrain:
-            or_shipped(folder, name)
-    if "sft" in cfg.retrain:
-        or_shipped(cfg.sft_start, "qwen-stage2")
-    or_shipped(cfg.sam_base, "sam2-base")  # the SAM 2 rows before stage 3, and stage 3's start
+            or_shipped(getattr(cfg.models, stage), name)
 
 
 def demo_models(cfg: DemoConfig, out: Path, data: Path, log: Log = print) -> DemoModels:
-    """The folders of every stage: retrained into ``out`` where ``cfg.retrain`` says, else named or shipped."""
+    """The folders of every stage: retrained into ``out/<stage>`` where ``cfg.retrain`` says, each
+    from its start (``STARTS``), else named or shipped."""
+    folders = {
+        stage: or_shipped(getattr(cfg.models, stage), name)
+        for stage, name in SHIPPED_STAGES.items()
+        if stage not in cfg.retrain
+    }
+    runs: dict[str, Any] = {}
+    for stage in STAGES:  # each stage's start comes before it
+        if stage in cfg.retrain:
+            start = folders[STARTS[stage]]
+            runs[stage] = _train_stage(cfg, stage, start, out, data)
+            folders[stage] = str(out / stage / "model")
+            log(f"      {stage} from {start}: {_held_out(runs[stage])}")
+    if "grpo" not in cfg.retrain and cfg.grpo_check_steps:
+        from affgrasp_jax.train.grpo import train_grpo
+
+        check = dataclasses.replace(
+            cfg.grpo,
+            model=folders["cot_sft"],
+            data_root=str(data),
+            mesh=cfg.mesh,
+            steps=cfg.grpo_check_steps,
+            eval_subset="",
+            export="none",
+            checkpoint_every=cfg.grpo_check_steps,
+            eval_every=0,
+            sample_every=0,
+            optim=dataclasses.replace(cfg.grpo.optim, warmup_steps=0),
+        )
+        runs["grpo_check"] = train_grpo(check, out / "grpo_check")
+        log(
+            f"      {cfg.grpo_check_steps} GRPO steps from the CoT-SFT model: "
+            f"{runs['grpo_check']['mean_step_s']:.1f} s a step"
+        )
+    return DemoModels(**{stage: folders[stage] for stage in SHIPPED_STAGES}, runs=runs)
+
+
+def _train_stage(cfg: DemoConfig, stage: str, start: str, out: Path, data: Path) -> dict[str, Any]:
+    """Trains ``stage`` from the folder ``start`` into ``out/<stage>``; returns the trainer's report.
+
+    The SFT stages' targets are brief template CoT (``brief_cot``): the cold start's of ``cfg.cold``
+    (its scenes written into ``out/cold`` once), the control's of the demo's training scenes.
+    """
     from affgrasp_jax.train.grpo import train_grpo
     from affgrasp_jax.train.sam import train_sam
     from affgrasp_jax.train.sft import train_sft
 
-    runs: dict[str, Any] = {}
-    if "sft" in cfg.retrain:
-        start = or_shipped(cfg.sft_start, "qwen-stage2")
-        runs["sft"] = train_sft(
-            dataclasses.replace(cfg.sft, model=start, data_root=str(data), mesh=cfg.mesh), out / "sft"
+    if stage == "sam":
+        return train_sam(
+            dataclasses.replace(cfg.sam_train, model=start, data_root=str(data), mesh=cfg.mesh), out / stage
         )
-        sft = str(out / "sft" / "model")
-        log(f"      SFT from {start}: {_held_out(runs['sft'])}")
-    else:
-        sft = or_shipped(cfg.sft_model, "qwen-sft")
-    base = write_base_model(sft, out / "models" / "base", cfg.seed)
-    grpo_cfg = dataclasses.replace(cfg.grpo, model=sft, data_root=str(data), mesh=cfg.mesh)
-    if "grpo" in cfg.retrain:
-        runs["grpo"] = train_grpo(grpo_cfg, out / "grpo")
-        grpo = str(out / "grpo" / "model")
-        log(f"      GRPO from the SFT model: {_held_out(runs['grpo'])}")
-    else:
-        grpo = or_shipped(cfg.grpo_model, "qwen-grpo")
-        if cfg.grpo_check_steps:
-            check = dataclasses.replace(
-                grpo_cfg,
-                steps=cfg.grpo_check_steps,
-                eval_subset="",
-                export="none",
-                checkpoint_every=cfg.grpo_check_steps,
-                eval_every=0,
-                sample_every=0,
-                optim=dataclasses.replace(grpo_cfg.optim, warmup_steps=0),
-            )
-            runs["grpo_check"] = train_grpo(check, out / "grpo_check")
-            log(
-                f"      {cfg.grpo_check_steps} GRPO steps from the SFT model: "
-                f"{runs['grpo_check']['mean_step_s']:.1f} s a step"
-            )
-    sam_base = or_shipped(cfg.sam_base, "sam2-base")
-    if "sam" in cfg.retrain:
-        runs["sam"] = train_sam(
-            dataclasses.replace(cfg.sam_train, model=sam_base, data_root=str(data), mesh=cfg.mesh), out / "sam"
-        )
-        sam = str(out / "sam" / "model")
-        before, after = runs["sam"]["eval"]["before"], runs["sam"]["eval"]["after"]
-        log(f"      SAM 2 on the part masks: held-out gIoU {before['gIoU']:.3f} -> {after['gIoU']:.3f}")
-    else:
-        sam = or_shipped(cfg.sam, "sam2")
-    return DemoModels(base=base, sft=sft, grpo=grpo, sam_base=sam_base, sam=sam, runs=runs)
+    if stage == "grpo":
+        return train_grpo(dataclasses.replace(cfg.grpo, model=start, data_root=str(data), mesh=cfg.mesh), out / stage)
+    sft = getattr(cfg, stage)
+    root = data
+    if stage in ("sft", "cot_sft"):
+        root = out / "cold"
+        if not (root / META).is_file():
+            generate(cfg.cold, root)
+    cot = brief_cot(root, sft.train_subset, cfg.segment.input_size, out / "cot" / root.name)
+    return train_sft(dataclasses.replace(sft, model=start, data_root=str(root), cot=cot, mesh=cfg.mesh), out / stage)
 
 
-def write_base_model(sft: str | Path, folder: Path, seed: int = 0) -> str:
-    """The ablation's first row: the SFT model's architecture (its ``config.json``) with random
-    weights (``seed``), saved with the SFT model's tokenizer as any checkpoint is."""
-    from flax import nnx
+def brief_cot(root: Path, subsets: str, size: int, out: Path) -> str:
+    """``affgrasp data cot template_style=brief`` of every sample of ``subsets`` (``+``-joined) under
+    ``root``, the answers in a ``size`` px square; returns the path of the one JSONL of all
+    (``out/cot.jsonl``, written once)."""
+    from affgrasp_jax.data.config import DataConfig
+    from affgrasp_jax.data.cot.config import CotConfig
+    from affgrasp_jax.data.cot.pipeline import run_cot
+    from affgrasp_jax.data.cot.records import RECORDS
 
-    from affgrasp_jax.models.hf_checkpoint import read_config
-    from affgrasp_jax.models.qwen2_5_vl import Qwen2_5_VLForConditionalGeneration, from_hf_config
-    from affgrasp_jax.models.qwen2_5_vl.processing import load_tokenizer
-
-    model = Qwen2_5_VLForConditionalGeneration(read_config(sft, from_hf_config), rngs=nnx.Rngs(seed))
-    model.save_pretrained(folder)
-    load_tokenizer(sft).save_pretrained(str(folder))
-    return str(folder)
+    path = out / RECORDS
+    if not path.is_file():
+        parts = []
+        for subset in subsets.split(POOL_SEPARATOR):
+            cot = CotConfig(data=DataConfig(root=str(root), subset=subset, image_size=size), template_style="brief")
+            run_cot(cot, out / subset)
+            parts.append((out / subset / RECORDS).read_text())
+        write_atomic(path, "".join(parts))
+    return str(path)
 
 
 def _held_out(report: dict[str, Any]) -> str:
-    """A trainer report's held-out accuracy before -> after, as one phrase."""
+    """A trainer report's held-out figures before -> after, as one phrase."""
     record = report.get("eval") or {}
     if "before" not in record or "after" not in record:
         return "no held-out evaluation"
     before, after = record["before"], record["after"]
+    if "gIoU" in before:  # SAM 2's
+        return f"held-out gIoU {before['gIoU']:.3f} -> {after['gIoU']:.3f}"
     phrase = f"held-out accuracy reward {before['accuracy']:.3f} -> {after['accuracy']:.3f}"
     if before.get("box_iou") is not None and after.get("box_iou") is not None:
         phrase += f", box IoU {before['box_iou']:.3f} -> {after['box_iou']:.3f}"
@@ -238,3 +256,34 @@ def run_ablation(cfg: DemoConfig, out: Path, data: Path, models: DemoModels) -> 
 def _slug(name: str) -> str:
     """A row name as a folder name."""
     return "".join(c if c.isalnum() else "_" for c in name.lower()).strip("_").replace("__", "_")
+
+
+def ablation_intervals(eval_dir: Path, subsets: tuple[str, ...], level: float) -> dict[str, Any]:
+    """Bootstrap intervals over scenes (``eval.bootstrap``) of the rows scored into ``eval_dir``.
+
+    ``groups`` names the subsets each figure averages: ``all`` of them and, when any were scored,
+    the ``reasoning`` ones. ``rows`` {row: {group: [mean gIoU, low, high]}}; ``differences`` a
+    record per pair of ``COMPARISONS`` (paired: the same scenes resampled for both rows).
+    """
+    groups = {"all": list(subsets)}
+    reasoning = [s for s in subsets if s in REASONING_SUBSETS]
+    if reasoning:
+        groups["reasoning"] = reasoning
+    scores = {name: scene_ious(eval_dir / _slug(name), subsets) for name, *_ in ABLATION}
+
+    def part(row: dict[str, Any], group: list[str]) -> dict[str, Any]:
+        return {s: row[s] for s in group}
+
+    rows = {
+        name: {g: list(mean_interval(part(row, group), level)) for g, group in groups.items()}
+        for name, row in scores.items()
+    }
+    differences = [
+        {"after": after, "before": before}
+        | {
+            g: list(difference_interval(part(scores[after], group), part(scores[before], group), level))
+            for g, group in groups.items()
+        }
+        for after, before in COMPARISONS
+    ]
+    return {"level": level, "groups": groups, "rows": rows, "differences": differences}

@@ -136,26 +136,28 @@ C.register_preset(GrpoTrainConfig, "tiny")(
         eval_batch_size=4,
     )
 )
-# GRPO of the shipped demo model (``model=`` its SFT export): LoRA r8 on the text model, 16 prompts x G = 8
-# at temperature 0.5 (instructions and reasoning questions pooled, as in SFT's last stage), the
-# paper's rewards; the rate is the tiny model's, not the paper's 1e-6.
+# GRPO of the shipped demo model (``model=`` its CoT cold start) on the ablation's RL set: LoRA r8
+# on the text model, 16 prompts x G = 8 at temperature 0.5 (instructions and reasoning questions
+# pooled), completions of up to 224 tokens (the brief CoT and its answer), the paper's rewards; the
+# rate is the tiny model's, not the paper's 1e-6. The RL set holds no held-out subset.
 C.register_preset(GrpoTrainConfig, "demo")(
     lambda: GrpoTrainConfig(
         model_preset="demo",
         lora=LoraConfig(rank=8, alpha=16.0, target=TEXT_LORA_TARGET),
-        synth=C.preset(SynthConfig, "demo-stage2"),
+        synth=C.preset(SynthConfig, "ablation-rl"),
         train_subset="synth_train+synth_reasoning_train",
         segment=SHIPPED_SEGMENT,
-        sampler=SamplerConfig(max_new_tokens=128, temperature=0.5, group_size=8, prompt_buckets=(64, 128)),
+        sampler=SamplerConfig(max_new_tokens=224, temperature=0.5, group_size=8, prompt_buckets=(64, 128)),
         update=GrpoStepConfig(beta=0.04, temperature=0.5),
         prompts_per_step=16,
-        steps=100,
+        steps=200,
         optim=OptimConfig(learning_rate=1e-3, schedule="cosine", min_lr_ratio=0.1, weight_decay=0.0),
         log_every=1,
         checkpoint_every=25,
         keep_checkpoints=2,
         sample_every=25,
-        eval_every=25,
+        eval_subset="",
+        eval_every=0,
         eval_batch_size=64,
     )
 )

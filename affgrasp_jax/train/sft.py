@@ -137,6 +137,33 @@ C.register_preset(SftTrainConfig, "demo-stage3")(
 )
 
 
+def _demo_ablation(synth: str, steps: int, learning_rate: float, warmup: int, checkpoint_every: int) -> SftTrainConfig:
+    """Stage 3's pooled SFT on one of the ablation's sets (``SynthConfig`` presets ``ablation-cold``,
+    ``ablation-rl``), its targets from ``cot=`` (brief CoT: up to 256 tokens); the sets hold no
+    held-out subset."""
+    return dataclasses.replace(
+        C.preset(SftTrainConfig, "demo-stage3"),
+        synth=C.preset(SynthConfig, synth),
+        steps=steps,
+        max_target_tokens=256,
+        optim=OptimConfig(
+            learning_rate=learning_rate, schedule="cosine", warmup_steps=warmup, min_lr_ratio=0.1, weight_decay=0.0
+        ),
+        checkpoint_every=checkpoint_every,
+        eval_subset="",
+        eval_every=0,
+    )
+
+
+# The ablation's cold start from ``qwen-stage2`` (``answers_only=true``: its plain-SFT row): 300
+# steps of 32 on its 400 samples; at stage 3's rate in 100 steps a fifth of the answers still parsed
+# (docs/results/grpo.md).
+C.register_preset(SftTrainConfig, "demo-cot")(lambda: _demo_ablation("ablation-cold", 300, 1e-3, 20, 100))
+# The SFT control from the CoT cold start: the RL set's true answers as targets, as many samples
+# (100 x 32) as GRPO's prompts (200 x 16).
+C.register_preset(SftTrainConfig, "demo-control")(lambda: _demo_ablation("ablation-rl", 100, 5e-4, 10, 50))
+
+
 def check_config(cfg: SftTrainConfig) -> None:
     """Raises ``ConfigError`` naming the first field that cannot work (``steps`` once resolved)."""
     check_policy_run(cfg)
