@@ -71,35 +71,28 @@ register_preset(SynthConfig, "demo-stage2")(
         reasoning_hard=64,
     )
 )
+
+
+def _training_set(seed: int, train: int, reasoning_train: int) -> SynthConfig:
+    """Full 112 px scenes for training only: no held-out split."""
+    return SynthConfig(
+        seed=seed,
+        width=112,
+        height=112,
+        train=train,
+        reasoning_train=reasoning_train,
+        val_seen=0,
+        val_novel=0,
+        reasoning_easy=0,
+        reasoning_hard=0,
+    )
+
+
 # The ablation's split in miniature, as the paper's (3,313 cold-start samples, 39,087 for RL): a
 # cold-start set about 8 % the size of the RL set, instructions and reasoning questions 4 : 1 in
 # both, on seeds of their own (the demo scores seed 1).
-register_preset(SynthConfig, "ablation-cold")(
-    lambda: SynthConfig(
-        seed=3,
-        width=112,
-        height=112,
-        train=320,
-        reasoning_train=80,
-        val_seen=0,
-        val_novel=0,
-        reasoning_easy=0,
-        reasoning_hard=0,
-    )
-)
-register_preset(SynthConfig, "ablation-rl")(
-    lambda: SynthConfig(
-        seed=2,
-        width=112,
-        height=112,
-        train=4096,
-        reasoning_train=1024,
-        val_seen=0,
-        val_novel=0,
-        reasoning_easy=0,
-        reasoning_hard=0,
-    )
-)
+register_preset(SynthConfig, "ablation-cold")(lambda: _training_set(3, 320, 80))
+register_preset(SynthConfig, "ablation-rl")(lambda: _training_set(2, 4096, 1024))
 register_preset(SynthConfig, "demo")(
     lambda: SynthConfig(
         seed=1,
